@@ -1,0 +1,317 @@
+"""Configuration of the COT policy (conditional optimal-transport flow matching).
+
+Defaults are the paper's simulation settings (Sochopoulos et al., 2025), which follow Diffusion
+Policy's Push-T setup: 2 observations, chunks of 16 actions of which 8 are executed, the
+Diffusion Policy 1-D U-Net with FiLM and a ResNet-18 image encoder (random init, GroupNorm, spatial
+softmax), and a midpoint solver at 2 network evaluations per chunk.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
+from lerobot.utils.constants import OBS_STATE
+
+from .coupling import COUPLINGS
+from .solvers import SOLVERS, check_solver
+
+
+@PreTrainedConfig.register_subclass("cot")
+@dataclass
+class CotConfig(PreTrainedConfig):
+    """Configuration for :class:`~lerobot_cot.modeling_cot.CotPolicy`.
+
+    Observation / action layout:
+        n_obs_steps: Observations of the current and previous steps fed to the policy.
+        horizon: Length of the predicted action chunk (a multiple of ``2 ** len(down_dims)``).
+        n_action_steps: Actions of each chunk executed before predicting again
+            (``<= horizon - n_obs_steps + 1``).
+        drop_n_last_frames: Frames at each episode's end never used as a sample's first frame
+            (LeRobot's sampler reads it; ``horizon - n_action_steps - n_obs_steps + 1`` by default).
+        normalization_mapping: Per feature type, LeRobot's normalisation mode (as Diffusion Policy:
+            MEAN_STD for images, MIN_MAX for state, environment state and actions).
+
+    Image encoder (LeRobot's ``DiffusionRgbEncoder``):
+        vision_backbone: torchvision ResNet name.
+        pretrained_backbone_weights: torchvision weights name, or None for random init (the paper's).
+        use_group_norm: Replace BatchNorm by GroupNorm (needs random init).
+        crop_shape: (H, W) crop; random in training, centred in eval. None disables cropping.
+        crop_is_random: Random crop in training (always centred in eval).
+        spatial_softmax_num_keypoints: Keypoints of the spatial-softmax pooling.
+        use_separate_rgb_encoder_per_camera: One encoder per camera instead of a shared one.
+
+    Velocity network (LeRobot's ``DiffusionConditionalUnet1d``):
+        down_dims: Channels of each U-Net stage.
+        kernel_size: Convolution kernel size.
+        n_groups: GroupNorm groups in the U-Net blocks.
+        time_embed_dim: Size of the sinusoidal flow-time embedding.
+        time_scale: Flow time t in [0, 1] is multiplied by this before the sinusoidal embedding
+            (the embedding's frequencies were designed for integer diffusion steps).
+        use_film_scale_modulation: FiLM scales as well as biases.
+
+    Coupling (how noise is paired with actions in a batch):
+        coupling: ``independent`` (CFM), ``ot`` (minibatch OT on actions: OT-CFM) or ``cot``
+            (conditional OT: COT-CFM).
+        gamma: Weight of the condition term, ``"auto"`` or a float >= 0. The cost is
+            ``||x0 - x1||^2 + gamma^2 ||c0 - c1||^2`` over flattened normalised chunks.
+        gamma_ratio: With ``gamma="auto"``, gamma is set per batch so that
+            ``gamma^2 * mean(||c0_i - c1_j||^2) = gamma_ratio * mean(||x0_i - x1_j||^2)``, both means
+            over all batch pairs (i, j). 0 when all conditions of the batch are identical.
+        num_clusters: k-means clusters K of the condition coupler; 0 = COT on the continuous features.
+            K = 1 reduces COT to OT-CFM.
+        pca_components: PCA components of the flattened image history.
+        coupler_seed: Seed of the coupler fit (PCA sketch, k-means init).
+        coupler_path: A coupler file to use instead of fitting (its fingerprint must match the dataset
+            and these settings).
+        coupler_cache_dir: Where fitted couplers are cached per dataset and config; None =
+            ``$HF_LEROBOT_HOME/cot_couplers``.
+        coupler_batch_size: Samples per batch while fitting the coupler.
+        coupler_in_memory_max_mb: Image data above this size is fit with streaming randomized PCA
+            instead of an exact in-memory SVD.
+        refit_coupler: When loading a checkpoint to train on (``--policy.path`` / ``--resume``), fit a new
+            coupler on the training dataset instead of requiring the stored one to match it.
+
+    Inference:
+        solver: ``euler``, ``midpoint``, ``rk4`` or adaptive ``dopri5``.
+        num_inference_steps: Network evaluations per chunk (NFE) for the fixed-step solvers; must be
+            a multiple of the solver's evaluations per step (1, 2, 4). Ignored by ``dopri5``.
+        ode_atol, ode_rtol: dopri5 tolerances.
+        ode_max_nfe: dopri5 gives up (with an error) after this many evaluations.
+        clip_actions: Clip the sampled (normalised) chunk to [-1, 1], the MIN_MAX range.
+
+    Training:
+        do_mask_loss_for_padding: Leave copy-padded actions past an episode's end out of the loss.
+        use_ema: Keep an exponential moving average of the weights, used for inference.
+        ema_power, ema_inv_gamma, ema_max_decay, ema_min_decay: EMA decay after ``k`` updates is
+            ``1 - (1 + k / inv_gamma) ** -power`` clamped to [min_decay, max_decay] (Diffusion Policy's
+            power-law warm-up).
+        optimizer_* / scheduler_warmup_steps: AdamW and cosine schedule with linear warm-up.
+    """
+
+    # Inputs / outputs
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    drop_n_last_frames: int = 7
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Image encoder
+    vision_backbone: str = "resnet18"
+    pretrained_backbone_weights: str | None = None
+    use_group_norm: bool = True
+    crop_shape: tuple[int, int] | None = (76, 76)
+    crop_is_random: bool = True
+    spatial_softmax_num_keypoints: int = 32
+    use_separate_rgb_encoder_per_camera: bool = True
+
+    # U-Net
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    kernel_size: int = 5
+    n_groups: int = 8
+    time_embed_dim: int = 128
+    time_scale: float = 100.0
+    use_film_scale_modulation: bool = True
+
+    # Coupling
+    coupling: str = "cot"
+    gamma: str = "auto"
+    gamma_ratio: float = 10.0
+    num_clusters: int = 64
+    pca_components: int = 100
+    coupler_seed: int = 0
+    coupler_path: str | None = None
+    coupler_cache_dir: str | None = None
+    coupler_batch_size: int = 256
+    coupler_in_memory_max_mb: int = 1024
+    refit_coupler: bool = False
+
+    # Inference
+    solver: str = "midpoint"
+    num_inference_steps: int = 2
+    ode_atol: float = 1e-5
+    ode_rtol: float = 1e-5
+    ode_max_nfe: int = 1000
+    clip_actions: bool = True
+
+    # Training
+    do_mask_loss_for_padding: bool = False
+    use_ema: bool = True
+    ema_power: float = 0.75
+    ema_inv_gamma: float = 1.0
+    ema_max_decay: float = 0.9999
+    ema_min_decay: float = 0.0
+
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.95, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 500
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.gamma = str(self.gamma)
+
+        def need(cond: bool, name: str, allowed: str) -> None:
+            if not cond:
+                raise ValueError(f"`{name}` must be {allowed}; got {getattr(self, name)!r}.")
+
+        def positive_int(name: str) -> None:
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an integer >= 1")
+
+        for name in (
+            "n_obs_steps",
+            "horizon",
+            "n_action_steps",
+            "kernel_size",
+            "n_groups",
+            "time_embed_dim",
+            "spatial_softmax_num_keypoints",
+            "pca_components",
+            "coupler_batch_size",
+            "ode_max_nfe",
+            "coupler_in_memory_max_mb",
+        ):
+            positive_int(name)
+        need(self.drop_n_last_frames >= 0, "drop_n_last_frames", "an integer >= 0")
+        need(self.coupling in COUPLINGS, "coupling", f"one of {list(COUPLINGS)}")
+        need(self.solver in SOLVERS, "solver", f"one of {list(SOLVERS)}")
+        check_solver(self.solver, self.num_inference_steps)
+        if self.gamma != "auto":
+            try:
+                g = float(self.gamma)
+            except ValueError:
+                g = float("nan")
+            need(math.isfinite(g) and g >= 0, "gamma", "'auto' or a finite float >= 0")
+        need(math.isfinite(self.gamma_ratio) and self.gamma_ratio > 0, "gamma_ratio", "a finite float > 0")
+        need(
+            isinstance(self.num_clusters, int) and self.num_clusters >= 0,
+            "num_clusters",
+            "an integer >= 0 (0 = no clustering)",
+        )
+        need(self.ode_atol > 0, "ode_atol", "> 0")
+        need(self.ode_rtol > 0, "ode_rtol", "> 0")
+        need(math.isfinite(self.time_scale) and self.time_scale > 0, "time_scale", "a finite float > 0")
+        need(self.vision_backbone.startswith("resnet"), "vision_backbone", "a torchvision ResNet name")
+        need(
+            not (self.use_group_norm and self.pretrained_backbone_weights),
+            "use_group_norm",
+            "False when pretrained_backbone_weights is set (GroupNorm would ruin pretrained BatchNorm weights)",
+        )
+        need(
+            self.crop_shape is None or (len(self.crop_shape) == 2 and min(self.crop_shape) > 0),
+            "crop_shape",
+            "None or a pair of positive integers",
+        )
+        need(
+            len(self.down_dims) >= 1 and all(d % self.n_groups == 0 for d in self.down_dims),
+            "down_dims",
+            f"a non-empty tuple of multiples of n_groups={self.n_groups}",
+        )
+        need(
+            self.horizon % (2 ** len(self.down_dims)) == 0,
+            "horizon",
+            f"a multiple of 2**len(down_dims)={2 ** len(self.down_dims)}",
+        )
+        need(
+            self.n_action_steps <= self.horizon - self.n_obs_steps + 1,
+            "n_action_steps",
+            f"<= horizon - n_obs_steps + 1 = {self.horizon - self.n_obs_steps + 1}",
+        )
+        for name in ("ema_power", "ema_inv_gamma"):
+            need(getattr(self, name) > 0, name, "> 0")
+        need(0 <= self.ema_min_decay <= self.ema_max_decay < 1, "ema_max_decay", "in [ema_min_decay, 1)")
+        need(self.optimizer_lr > 0, "optimizer_lr", "> 0")
+        need(self.optimizer_weight_decay >= 0, "optimizer_weight_decay", ">= 0")
+        need(self.scheduler_warmup_steps >= 0, "scheduler_warmup_steps", ">= 0")
+
+    @property
+    def gamma_value(self) -> float | str:
+        """``gamma`` as the coupling takes it: the string ``"auto"`` or a float."""
+        return "auto" if self.gamma == "auto" else float(self.gamma)
+
+    # ---- LeRobot hooks ---------------------------------------------------------------------------
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        """Checks that need the input features (called once they are known)."""
+        if not self.image_features and self.robot_state_feature is None and self.env_state_feature is None:
+            raise ValueError(
+                f"`coupling`={self.coupling!r}: the COT policy needs at least one input among images "
+                "(observation.image*), observation.state and observation.environment_state, to condition "
+                "the flow on (and, for coupling='cot', to build the pairing conditions from); the dataset "
+                f"has none (input features: {list(self.input_features or {})})."
+            )
+        if self.action_feature is None:
+            raise ValueError("COT needs an `action` output feature.")
+        if self.image_features:
+            first_key, first = next(iter(self.image_features.items()))
+            for key, ft in self.image_features.items():
+                if ft.shape != first.shape:
+                    raise ValueError(
+                        f"`{key}` has shape {ft.shape} but `{first_key}` has {first.shape}; "
+                        "all cameras must share one shape."
+                    )
+            if self.crop_shape is not None and (
+                self.crop_shape[0] > first.shape[1] or self.crop_shape[1] > first.shape[2]
+            ):
+                raise ValueError(
+                    f"`crop_shape` {tuple(self.crop_shape)} does not fit in the images {first.shape}."
+                )
+        if self.coupling == "cot":
+            image_dim = self.coupler_image_dim
+            if image_dim and self.pca_components > image_dim:
+                raise ValueError(
+                    f"`pca_components`={self.pca_components} is larger than the flattened image feature size "
+                    f"{image_dim} (cameras x n_obs_steps x C x H x W)."
+                )
+
+    @property
+    def coupler_image_dim(self) -> int:
+        """Size of the flattened image block the coupler's PCA sees."""
+        return sum(self.n_obs_steps * math.prod(ft.shape) for ft in self.image_features.values())
+
+    @property
+    def coupler_state_keys(self) -> list[str]:
+        """State features the coupler joins to the PCA block, in order."""
+        return [
+            k
+            for k, ft in (self.input_features or {}).items()
+            if (ft.type is FeatureType.STATE and k == OBS_STATE) or ft.type is FeatureType.ENV
+        ]
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

@@ -1,0 +1,200 @@
+"""LeRobot glue for the condition coupler: which features it sees, and fitting it on a dataset.
+
+The coupler is fit once, before training, on every frame of the training dataset (the "dataset
+preprocessing step"), cached per dataset and config, and stored in the policy checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from .condition_coupler import ConditionCoupler, FitReport, fit_coupler, load_coupler, save_coupler
+from .configuration_cot import CotConfig
+
+COUPLER_FILE = "cot_coupler.safetensors"
+_FINGERPRINT_VERSION = 1
+
+
+def make_coupler(config: CotConfig) -> ConditionCoupler:
+    """An unfitted coupler shaped for ``config``'s input features."""
+    state_dims = [config.n_obs_steps * config.input_features[k].shape[0] for k in config.coupler_state_keys]
+    return ConditionCoupler(
+        image_dim=config.coupler_image_dim,
+        state_dims=state_dims,
+        pca_components=config.pca_components,
+        num_clusters=config.num_clusters,
+    )
+
+
+def coupler_blocks(batch: dict[str, Tensor], config: CotConfig) -> tuple[Tensor | None, list[Tensor]]:
+    """The coupler's inputs from a *normalised* batch with observation history.
+
+    Images ``(B, n_obs_steps, C, H, W)`` of every camera are flattened and joined (camera order of
+    ``config.image_features``); each state ``(B, n_obs_steps, D)`` is flattened to its own block.
+    The same function serves the fit and training, so both see identical features.
+    """
+    image = None
+    if config.image_features:
+        image = torch.cat([batch[k].flatten(1) for k in config.image_features], dim=1)
+    return image, [batch[k].flatten(1) for k in config.coupler_state_keys]
+
+
+def coupler_fingerprint(config: CotConfig, dataset_meta: Any) -> str:
+    """Hash of what the fitted coupler depends on: the dataset's content summary and the settings."""
+    stats = {
+        k: {s: np.asarray(v).round(6).tolist() for s, v in d.items() if s in ("mean", "std", "min", "max")}
+        for k, d in (dataset_meta.stats or {}).items()
+        if k in config.input_features
+    }
+    payload = {
+        "version": _FINGERPRINT_VERSION,
+        "dataset": {
+            "repo_id": dataset_meta.repo_id,
+            "total_frames": int(dataset_meta.total_frames),
+            "total_episodes": int(dataset_meta.total_episodes),
+            "stats": stats,
+        },
+        "features": {
+            k: [config.input_features[k].type.name, list(config.input_features[k].shape)]
+            for k in [*config.image_features, *config.coupler_state_keys]
+        },
+        "normalization": {k: str(v) for k, v in sorted(config.normalization_mapping.items())},
+        "n_obs_steps": config.n_obs_steps,
+        "pca_components": config.pca_components,
+        "num_clusters": config.num_clusters,
+        "seed": config.coupler_seed,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def default_cache_dir() -> Path:
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    return Path(HF_LEROBOT_HOME) / "cot_couplers"
+
+
+class DatasetFrames:
+    """Every frame of a LeRobot dataset held in memory once (images as uint8), served as batches of
+    normalised samples with observation history, in dataset order.
+
+    History indices are clamped to the episode's first frame, as LeRobot pads ``delta_timestamps``.
+    """
+
+    def __init__(self, dataset: Any, config: CotConfig, stats: dict, batch_size: int, progress: bool = True):
+        from lerobot.processor import NormalizerProcessorStep
+
+        self.config = config
+        self.batch_size = batch_size
+        self.image_keys = list(config.image_features)
+        self.state_keys = config.coupler_state_keys
+        keys = self.image_keys + self.state_keys
+        self.normalizer = NormalizerProcessorStep(
+            features={k: config.input_features[k] for k in keys},
+            norm_map=config.normalization_mapping,
+            stats=stats,
+        )
+        n = len(dataset)
+        self.frames: dict[str, Tensor] = {}
+        episode = torch.empty(n, dtype=torch.long)
+        # Decoding dominates on real datasets; worker processes only pay off beyond a few thousand frames.
+        workers = 0 if n < 4096 else min(4, os.cpu_count() or 1)
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=batch_size, shuffle=False, num_workers=workers
+        )
+        off = 0
+        for item in tqdm(loader, desc="coupler: reading dataset frames", disable=not progress, leave=False):
+            b = item["episode_index"].shape[0]
+            for k in keys:
+                v = item[k]
+                if k in self.image_keys:  # float [0, 1] -> uint8 keeps 5.7 GB of Push-T history at 0.7 GB
+                    v = (v * 255).round().clamp(0, 255).to(torch.uint8)
+                if k not in self.frames:
+                    self.frames[k] = torch.empty((n, *v.shape[1:]), dtype=v.dtype)
+                self.frames[k][off : off + b] = v
+            episode[off : off + b] = item["episode_index"]
+            off += b
+        # First frame of each sample's episode, for clamping the history.
+        starts = torch.zeros(n, dtype=torch.long)
+        new_ep = torch.ones(n, dtype=torch.bool)
+        new_ep[1:] = episode[1:] != episode[:-1]
+        first = torch.nonzero(new_ep).flatten()
+        counts = torch.diff(torch.cat([first, torch.tensor([n])]))
+        starts = torch.repeat_interleave(first, counts)
+        self.starts = starts
+        self.num_samples = n
+
+    def __call__(self) -> Iterator[tuple[Tensor | None, list[Tensor]]]:
+        from lerobot.processor.converters import batch_to_transition, transition_to_batch
+
+        offsets = torch.arange(1 - self.config.n_obs_steps, 1)
+        for lo in range(0, self.num_samples, self.batch_size):
+            idx = torch.arange(lo, min(lo + self.batch_size, self.num_samples))
+            hist = torch.maximum(idx[:, None] + offsets[None], self.starts[idx][:, None])  # (b, n_obs)
+            batch = {}
+            for k, v in self.frames.items():
+                x = v[hist]
+                batch[k] = x.float() / 255 if k in self.image_keys else x.float()
+            batch = transition_to_batch(self.normalizer(batch_to_transition(batch)))
+            yield coupler_blocks(batch, self.config)
+
+
+def fit_coupler_on_dataset(
+    coupler: ConditionCoupler, config: CotConfig, dataset_meta: Any, progress: bool = True
+) -> FitReport:
+    """Read every frame of the dataset behind ``dataset_meta`` and fit ``coupler`` on it."""
+    from lerobot.datasets import LeRobotDataset
+
+    dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root)
+    frames = DatasetFrames(dataset, config, dataset_meta.stats, config.coupler_batch_size, progress)
+    return fit_coupler(
+        coupler,
+        frames,
+        frames.num_samples,
+        seed=config.coupler_seed,
+        in_memory_max_bytes=config.coupler_in_memory_max_mb << 20,
+        progress=progress,
+    )
+
+
+def prepare_coupler(coupler: ConditionCoupler, config: CotConfig, dataset_meta: Any) -> Path:
+    """Load the coupler from ``config.coupler_path`` or the cache, or fit it and fill the cache.
+
+    Under torch.distributed only rank 0 fits; the other ranks wait and load its file.
+    Returns the coupler file used.
+    """
+    fingerprint = coupler_fingerprint(config, dataset_meta)
+    if config.coupler_path:
+        load_coupler(coupler, config.coupler_path, fingerprint)
+        coupler.set_fingerprint(fingerprint)
+        logging.info("COT: loaded condition coupler from %s", config.coupler_path)
+        return Path(config.coupler_path)
+    cache_dir = Path(config.coupler_cache_dir) if config.coupler_cache_dir else default_cache_dir()
+    path = cache_dir / f"{fingerprint[:32]}.safetensors"
+    dist = torch.distributed.is_available() and torch.distributed.is_initialized()
+    rank = torch.distributed.get_rank() if dist else 0
+    if rank == 0 and not path.exists():
+        logging.info(
+            "COT: fitting the condition coupler on %s (%d frames)",
+            dataset_meta.repo_id,
+            dataset_meta.total_frames,
+        )
+        report = fit_coupler_on_dataset(coupler, config, dataset_meta)
+        logging.info("COT: coupler fit %s", report)
+        save_coupler(coupler, path, fingerprint, {"dataset": dataset_meta.repo_id, **report.__dict__})
+    if dist:
+        torch.distributed.barrier()
+    load_coupler(coupler, path, fingerprint)
+    coupler.set_fingerprint(fingerprint)
+    logging.info("COT: condition coupler from %s", path)
+    return path

@@ -1,0 +1,354 @@
+"""COT Policy: a flow-matching action-chunk policy whose training pairs noise and actions by
+conditional optimal transport (Sochopoulos et al., 2025).
+
+The network is Diffusion Policy's, reused from LeRobot: ``DiffusionRgbEncoder`` (ResNet + spatial
+softmax) per camera and ``DiffusionConditionalUnet1d`` (1-D U-Net with FiLM) as the velocity field
+``v(t, x | o)``. The policy class is thin; :class:`CotModel` holds the network.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections import deque
+from typing import Any
+
+import einops
+import torch
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d, DiffusionRgbEncoder
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from torch import Tensor, nn
+
+from .configuration_cot import CotConfig
+from .coupler_data import coupler_blocks, coupler_fingerprint, make_coupler, prepare_coupler
+from .coupling import couple
+from .flow import flow_matching_loss, interpolate, sample_time
+from .solvers import integrate
+
+
+def diffusion_module_config(config: CotConfig) -> DiffusionConfig:
+    """The DiffusionConfig that LeRobot's U-Net and image encoder read their sizes from."""
+    return DiffusionConfig(
+        input_features=config.input_features,
+        output_features=config.output_features,
+        device=config.device,
+        n_obs_steps=config.n_obs_steps,
+        horizon=config.horizon,
+        n_action_steps=config.n_action_steps,
+        vision_backbone=config.vision_backbone,
+        pretrained_backbone_weights=config.pretrained_backbone_weights,
+        use_group_norm=config.use_group_norm,
+        crop_shape=tuple(config.crop_shape) if config.crop_shape is not None else None,
+        crop_is_random=config.crop_is_random,
+        spatial_softmax_num_keypoints=config.spatial_softmax_num_keypoints,
+        use_separate_rgb_encoder_per_camera=config.use_separate_rgb_encoder_per_camera,
+        down_dims=tuple(config.down_dims),
+        kernel_size=config.kernel_size,
+        n_groups=config.n_groups,
+        diffusion_step_embed_dim=config.time_embed_dim,
+        use_film_scale_modulation=config.use_film_scale_modulation,
+    )
+
+
+class CotModel(nn.Module):
+    """Observation encoder + velocity U-Net. ``encode`` runs once per chunk, ``velocity`` per NFE."""
+
+    def __init__(self, config: CotConfig):
+        super().__init__()
+        self.config = config
+        dcfg = diffusion_module_config(config)
+        cond_dim = 0
+        if config.robot_state_feature is not None:
+            cond_dim += config.robot_state_feature.shape[0]
+        self.rgb_encoder: nn.Module | None = None
+        if config.image_features:
+            n_cam = len(config.image_features)
+            if config.use_separate_rgb_encoder_per_camera:
+                self.rgb_encoder = nn.ModuleList(DiffusionRgbEncoder(dcfg) for _ in range(n_cam))
+                cond_dim += self.rgb_encoder[0].feature_dim * n_cam
+            else:
+                self.rgb_encoder = DiffusionRgbEncoder(dcfg)
+                cond_dim += self.rgb_encoder.feature_dim * n_cam
+        if config.env_state_feature is not None:
+            cond_dim += config.env_state_feature.shape[0]
+        self.unet = DiffusionConditionalUnet1d(dcfg, global_cond_dim=cond_dim * config.n_obs_steps)
+
+    def encode(self, batch: dict[str, Tensor]) -> Tensor:
+        """Global conditioning (B, cond_dim * n_obs_steps) from observations with history."""
+        feats = []
+        if self.config.robot_state_feature is not None:
+            feats.append(batch[OBS_STATE])
+        if self.config.image_features:
+            images = torch.stack([batch[k] for k in self.config.image_features], dim=2)  # (B, S, N, C, H, W)
+            b, s = images.shape[:2]
+            if self.config.use_separate_rgb_encoder_per_camera:
+                per_cam = einops.rearrange(images, "b s n ... -> n (b s) ...")
+                out = torch.cat([enc(x) for enc, x in zip(self.rgb_encoder, per_cam, strict=True)])
+                feats.append(einops.rearrange(out, "(n b s) d -> b s (n d)", b=b, s=s))
+            else:
+                out = self.rgb_encoder(einops.rearrange(images, "b s n ... -> (b s n) ..."))
+                feats.append(einops.rearrange(out, "(b s n) d -> b s (n d)", b=b, s=s))
+        if self.config.env_state_feature is not None:
+            feats.append(batch[OBS_ENV_STATE])
+        return torch.cat(feats, dim=-1).flatten(1)
+
+    def velocity(self, t: Tensor, x: Tensor, global_cond: Tensor) -> Tensor:
+        """``v(t, x | o)`` for flow times ``t`` (B,) in [0, 1] and chunks ``x`` (B, horizon, action_dim)."""
+        return self.unet(x, t * self.config.time_scale, global_cond=global_cond)
+
+    def sample(
+        self, global_cond: Tensor, noise: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, int]:
+        """Integrate the flow from noise to a (normalised) action chunk; returns it and the NFE used."""
+        cfg = self.config
+        if noise is None:
+            shape = (global_cond.shape[0], cfg.horizon, cfg.action_feature.shape[0])
+            noise = torch.randn(
+                shape, device=global_cond.device, dtype=global_cond.dtype, generator=generator
+            )
+        x, nfe = integrate(
+            lambda t, x: self.velocity(t, x, global_cond),
+            noise,
+            solver=cfg.solver,
+            num_inference_steps=cfg.num_inference_steps,
+            atol=cfg.ode_atol,
+            rtol=cfg.ode_rtol,
+            max_nfe=cfg.ode_max_nfe,
+        )
+        return (x.clamp(-1, 1) if cfg.clip_actions else x), nfe
+
+
+def _ema_decay(config: CotConfig, num_updates: int) -> float:
+    """Diffusion Policy's power-law EMA warm-up: small decay early, ``ema_max_decay`` later."""
+    step = num_updates - 1
+    if step <= 0:
+        return 0.0
+    value = 1 - (1 + step / config.ema_inv_gamma) ** -config.ema_power
+    return max(config.ema_min_decay, min(value, config.ema_max_decay))
+
+
+class CotPolicy(PreTrainedPolicy):
+    """COT Policy for LeRobot (``--policy.type=cot``)."""
+
+    config_class = CotConfig
+    name = "cot"
+
+    def __init__(self, config: CotConfig, dataset_meta: Any | None = None, **kwargs: Any):
+        """
+        Args:
+            config: The policy configuration; its input/output features must be set.
+            dataset_meta: LeRobot dataset metadata. When given (lerobot-train does) and no pretrained
+                checkpoint is being loaded, the condition coupler is loaded from the cache or fit on
+                that dataset. Without it the coupler stays unfitted until weights are loaded.
+        """
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = CotModel(config)
+        self.ema_model: CotModel | None = None
+        if config.use_ema:
+            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
+        self.coupler = make_coupler(config) if config.coupling == "cot" else None
+        self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
+        self.last_nfe: int | None = None
+        loading = kwargs.get("_loading_pretrained", False) or bool(config.pretrained_path)
+        if self.coupler is not None and dataset_meta is not None and not loading:
+            prepare_coupler(self.coupler, config, dataset_meta)
+        self._queues: dict[str, deque] = {}
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: Any, *, dataset_meta: Any | None = None, **kwargs: Any):
+        """Load a checkpoint. With ``dataset_meta`` (lerobot-train's ``--resume`` / ``--policy.path``), the
+        stored coupler must have been fit on that dataset with these settings; it is never refit
+        silently (``refit_coupler=true`` fits a new one, e.g. to fine-tune on other data)."""
+        policy = super().from_pretrained(
+            pretrained_name_or_path, dataset_meta=dataset_meta, _loading_pretrained=True, **kwargs
+        )
+        coupler = policy.coupler
+        if coupler is None or dataset_meta is None:
+            return policy
+        expected = coupler_fingerprint(policy.config, dataset_meta)
+        if policy.config.refit_coupler or (not coupler.is_fitted and policy.config.coupler_path):
+            prepare_coupler(coupler, policy.config, dataset_meta)
+        elif not coupler.is_fitted:
+            raise ValueError(
+                f"checkpoint {pretrained_name_or_path} holds no fitted condition coupler (it was trained with "
+                f"coupling != 'cot'?); pass --policy.refit_coupler=true to fit one on {dataset_meta.repo_id}."
+            )
+        elif coupler.fingerprint_hex != expected:
+            raise ValueError(
+                f"the condition coupler in checkpoint {pretrained_name_or_path} was fit on another dataset or "
+                f"with other coupler settings than {dataset_meta.repo_id} with this config (fingerprint "
+                f"{coupler.fingerprint_hex[:16]}..., expected {expected[:16]}...); pass "
+                "--policy.refit_coupler=true to fit a new one."
+            )
+        return policy
+
+    # ---- LeRobot hooks ---------------------------------------------------------------------------
+
+    def get_optim_params(self) -> Any:
+        return self.model.parameters()
+
+    def reset(self) -> None:
+        """Clear the observation and action queues; call on env.reset()."""
+        n = self.config.n_obs_steps
+        self._queues = {ACTION: deque(maxlen=self.config.n_action_steps)}
+        for key in self._obs_keys():
+            self._queues[key] = deque(maxlen=n)
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """Called by lerobot-train after each optimizer step: advance the EMA of the weights."""
+        self.num_updates += 1
+        if self.ema_model is None:
+            return
+        decay = _ema_decay(self.config, int(self.num_updates))
+        ema_p = list(self.ema_model.parameters())
+        p = [q.detach() for q in self.model.parameters()]
+        torch._foreach_lerp_(ema_p, p, 1.0 - decay)
+        for eb, b in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):
+            eb.copy_(b)
+
+    @property
+    def inference_model(self) -> CotModel:
+        return self.ema_model if self.ema_model is not None else self.model
+
+    # ---- helpers ---------------------------------------------------------------------------------
+
+    def _obs_keys(self) -> list[str]:
+        keys = list(self.config.image_features)
+        if self.config.robot_state_feature is not None:
+            keys.append(OBS_STATE)
+        if self.config.env_state_feature is not None:
+            keys.append(OBS_ENV_STATE)
+        return keys
+
+    def _with_history(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Observation tensors as (B, n_obs_steps, ...) and shape-checked."""
+        out = dict(batch)
+        for key in self._obs_keys():
+            if key not in batch:
+                raise KeyError(
+                    f"observation {key!r} is missing from the batch (the policy expects {self._obs_keys()})."
+                )
+            ft = self.config.input_features[key]
+            x = batch[key]
+            if x.ndim == len(ft.shape) + 1:
+                x = x.unsqueeze(1).expand(-1, self.config.n_obs_steps, *ft.shape)
+            if (
+                x.ndim != len(ft.shape) + 2
+                or tuple(x.shape[2:]) != tuple(ft.shape)
+                or (x.shape[1] != self.config.n_obs_steps)
+            ):
+                raise ValueError(
+                    f"observation {key!r} has shape {tuple(x.shape)}; expected (B, {self.config.n_obs_steps}, "
+                    f"{', '.join(map(str, ft.shape))}) or (B, {', '.join(map(str, ft.shape))})."
+                )
+            out[key] = x
+        return out
+
+    def _check_finite(self, batch: dict[str, Tensor]) -> None:
+        keys = [k for k in (*self._obs_keys(), ACTION) if k in batch and batch[k].is_floating_point()]
+        ok = torch.stack([torch.isfinite(batch[k]).all() for k in keys])
+        if not bool(ok.all()):
+            bad = [k for k, good in zip(keys, ok.tolist(), strict=True) if not good]
+            raise ValueError(
+                f"non-finite values (NaN or inf) in batch features {bad} at update {int(self.num_updates)}; "
+                "check the dataset and its normalisation stats."
+            )
+
+    # ---- training --------------------------------------------------------------------------------
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
+        """Flow-matching loss on a normalised training batch.
+
+        ``reduction="none"`` returns per-sample losses (B,) (LeRobot's sample weighting uses them).
+        The dict holds coupling statistics for lerobot-train's log line: ``gamma``, the mean pairing
+        cost before / after the coupling (``cost_before``, ``cost_after``), their action-only parts,
+        and ``clusters`` (distinct condition clusters in the batch).
+        """
+        batch = self._with_history(batch)
+        if ACTION not in batch:
+            raise KeyError("training batch has no 'action'.")
+        self._check_finite(batch)
+        x1 = batch[ACTION]
+        cfg = self.config
+        c1, clusters = None, None
+        if cfg.coupling == "cot":
+            if self.coupler is None or not self.coupler.is_fitted:
+                raise RuntimeError(
+                    "coupling='cot' needs a fitted condition coupler, and this policy has none: construct it "
+                    "with `dataset_meta` (lerobot-train does), load a checkpoint that holds one, set "
+                    "`coupler_path`, or train with coupling='independent' or 'ot'."
+                )
+            c1, clusters = self.coupler(*coupler_blocks(batch, cfg))
+        x0 = torch.randn_like(x1)
+        pairing = couple(x0, x1, cfg.coupling, c1=c1, gamma=cfg.gamma_value, gamma_ratio=cfg.gamma_ratio)
+        global_cond = self.model.encode(batch)
+        t = sample_time(x1.shape[0], x1.device)
+        v = self.model.velocity(t, interpolate(pairing.x0, x1, t), global_cond)
+        mask = None
+        if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
+            mask = ~batch["action_is_pad"]
+        loss = flow_matching_loss(v, pairing.x0, x1, mask=mask, reduction=reduction)
+        if not bool(torch.isfinite(loss).all()):
+            raise FloatingPointError(
+                f"the loss became non-finite at update {int(self.num_updates)}; lower optimizer_lr or check "
+                "the data. No checkpoint is written from a non-finite loss."
+            )
+        info = {
+            "gamma": pairing.gamma,
+            "cost_before": pairing.cost_before,
+            "cost_after": pairing.cost_after,
+            "action_cost_before": pairing.action_cost_before,
+            "action_cost_after": pairing.action_cost_after,
+        }
+        if clusters is not None:
+            info["clusters"] = float(torch.unique(clusters).numel())
+        return loss, info
+
+    # ---- inference -------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """The ``n_action_steps`` actions (B, n_action_steps, action_dim) from the current step.
+
+        With populated queues (during a rollout) the observation history comes from them; otherwise
+        the batch must hold observations with history (or single frames, which are repeated).
+        """
+        queues_populated = any(len(self._queues[k]) > 0 for k in self._obs_keys())
+        if queues_populated:
+            batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._obs_keys()}
+        else:
+            batch = self._with_history(batch)
+        model = self.inference_model
+        actions, self.last_nfe = model.sample(model.encode(batch), noise=noise)
+        start = self.config.n_obs_steps - 1
+        return actions[:, start : start + self.config.n_action_steps]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """One action (B, action_dim) per call; a new chunk is sampled every ``n_action_steps`` calls."""
+        batch = {k: v for k, v in batch.items() if k != ACTION}
+        for key in self._obs_keys():
+            if key not in batch:
+                raise KeyError(f"observation {key!r} is missing (the policy expects {self._obs_keys()}).")
+            ft = self.config.input_features[key]
+            if tuple(batch[key].shape[1:]) != tuple(ft.shape):
+                raise ValueError(
+                    f"observation {key!r} has shape {tuple(batch[key].shape)}; expected (B, "
+                    f"{', '.join(map(str, ft.shape))})."
+                )
+        self._queues = populate_queues(self._queues, batch)
+        if len(self._queues[ACTION]) == 0:
+            actions = self.predict_action_chunk(batch, noise=noise)
+            self._queues[ACTION].extend(actions.transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(math.prod(p.shape) for p in module.parameters())

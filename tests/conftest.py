@@ -1,0 +1,52 @@
+import os
+import sys
+from pathlib import Path
+
+# Offline, always: the tests build their datasets locally.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+os.environ.setdefault("WANDB_MODE", "disabled")
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+    yield
+
+
+@pytest.fixture(scope="session")
+def lerobot_home(tmp_path_factory):
+    """An isolated HF_LEROBOT_HOME (for the coupler cache) shared by the session."""
+    home = tmp_path_factory.mktemp("lerobot_home")
+    return home
+
+
+@pytest.fixture(scope="session")
+def tiny_image_ds(tmp_path_factory):
+    """Images (32x32) + state, 4 episodes of 24 frames."""
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from helpers import make_tiny_dataset
+
+    root = tmp_path_factory.mktemp("ds") / "tiny_image"
+    make_tiny_dataset(root, repo_id="local/tiny_image", image_hw=(32, 32))
+    return LeRobotDatasetMetadata("local/tiny_image", root=root)
+
+
+@pytest.fixture(scope="session")
+def tiny_state_ds(tmp_path_factory):
+    """State + environment state, no images (Push-T keypoints-like), 6 episodes of 30 frames."""
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from helpers import make_tiny_dataset
+
+    root = tmp_path_factory.mktemp("ds") / "tiny_state"
+    make_tiny_dataset(
+        root, repo_id="local/tiny_state", image_hw=None, env_state=True, n_episodes=6, episode_len=30, seed=1
+    )
+    return LeRobotDatasetMetadata("local/tiny_state", root=root)

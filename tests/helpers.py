@@ -1,0 +1,144 @@
+"""Small datasets and configs for the tests (built locally; the Hub is never reached)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+
+from lerobot_cot.configuration_cot import CotConfig
+
+SMALL_NET = {
+    "down_dims": (16, 32),
+    "kernel_size": 3,
+    "n_groups": 4,
+    "time_embed_dim": 16,
+    "spatial_softmax_num_keypoints": 8,
+    "vision_backbone": "resnet18",
+}
+
+
+def make_tiny_dataset(
+    root: Path,
+    repo_id: str = "local/tiny_pusht",
+    n_episodes: int = 4,
+    episode_len: int = 24,
+    image_hw: tuple[int, int] | None = (32, 32),
+    env_state: bool = False,
+    seed: int = 0,
+):
+    """A Push-T-shaped LeRobotDataset: 2-D state and action, optional image / environment state.
+
+    The action is a deterministic function of the state plus a per-episode mode (+/-), so a policy can
+    learn it and the data has two modes per observation region.
+    """
+    from lerobot.datasets import LeRobotDataset
+
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+    }
+    if image_hw is not None:
+        features["observation.image"] = {
+            "dtype": "image",
+            "shape": (image_hw[0], image_hw[1], 3),
+            "names": ["height", "width", "channels"],
+        }
+    if env_state:
+        features["observation.environment_state"] = {"dtype": "float32", "shape": (4,), "names": None}
+    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(seed)
+    for ep in range(n_episodes):
+        pos = rng.uniform(100, 400, size=2).astype(np.float32)
+        sign = 1.0 if ep % 2 == 0 else -1.0
+        for _ in range(episode_len):
+            action = (pos + sign * np.array([20.0, -10.0], dtype=np.float32)).astype(np.float32)
+            frame = {"observation.state": pos.copy(), "action": action, "task": "push"}
+            if image_hw is not None:
+                img = np.zeros((image_hw[0], image_hw[1], 3), dtype=np.uint8)
+                r = int(pos[1] / 512 * (image_hw[0] - 4))
+                c = int(pos[0] / 512 * (image_hw[1] - 4))
+                img[r : r + 4, c : c + 4] = (255, 128 + 60 * int(sign), 0)
+                img += rng.integers(0, 20, size=img.shape, dtype=np.uint8)
+                frame["observation.image"] = img
+            if env_state:
+                frame["observation.environment_state"] = np.concatenate([pos, pos[::-1]]).astype(np.float32)
+            ds.add_frame(frame)
+            pos = (pos + 0.3 * (action - pos) + rng.normal(0, 1, 2)).astype(np.float32)
+        ds.save_episode()
+    ds.finalize()
+    return ds
+
+
+def tiny_config(
+    image_hw: tuple[int, int] | None = (32, 32), env_state: bool = False, **overrides
+) -> CotConfig:
+    """A small CotConfig with features set by hand (no dataset needed)."""
+    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(2,))}
+    if image_hw is not None:
+        inputs["observation.image"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw))
+    if env_state:
+        inputs["observation.environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(4,))
+    kw = dict(SMALL_NET)
+    kw.update(
+        device="cpu",
+        crop_shape=(image_hw[0] - 4, image_hw[1] - 4) if image_hw else None,
+        pca_components=8,
+        num_clusters=4,
+        horizon=16,
+        n_action_steps=8,
+    )
+    kw.update(overrides)
+    return CotConfig(
+        input_features=inputs,
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(2,))},
+        **kw,
+    )
+
+
+def random_batch(config: CotConfig, batch_size: int = 8, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A normalised-looking training batch with observation history for ``config``."""
+    g = torch.Generator().manual_seed(seed)
+    b, s = batch_size, config.n_obs_steps
+    batch = {}
+    for key, ft in config.input_features.items():
+        batch[key] = torch.randn((b, s, *ft.shape), generator=g)
+    batch["action"] = torch.rand((b, config.horizon, config.action_feature.shape[0]), generator=g) * 2 - 1
+    batch["action_is_pad"] = torch.zeros((b, config.horizon), dtype=torch.bool)
+    return batch
+
+
+def config_for(meta, **overrides) -> CotConfig:
+    """A small CotConfig whose features come from a dataset's metadata (as lerobot-train sets them)."""
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    features = dataset_to_policy_features(meta.features)
+    kw = dict(SMALL_NET)
+    img = [ft for ft in features.values() if ft.type is FeatureType.VISUAL]
+    kw.update(device="cpu", pca_components=8, num_clusters=4)
+    kw["crop_shape"] = (img[0].shape[1] - 4, img[0].shape[2] - 4) if img else None
+    kw.update(overrides)
+    return CotConfig(
+        input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
+        output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
+        **kw,
+    )
+
+
+def training_batches(meta, config: CotConfig, batch_size: int = 16, seed: int = 0):
+    """Normalised training batches from a local dataset, as lerobot-train builds them."""
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.factory import resolve_delta_timestamps
+
+    from lerobot_cot.processor_cot import make_cot_pre_post_processors
+
+    delta = resolve_delta_timestamps(config, meta)
+    ds = LeRobotDataset(meta.repo_id, root=meta.root, delta_timestamps=delta)
+    pre, _ = make_cot_pre_post_processors(config, meta.stats)
+    g = torch.Generator().manual_seed(seed)
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, generator=g, drop_last=True)
+    while True:
+        for b in loader:
+            yield pre(b)

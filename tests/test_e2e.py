@@ -1,0 +1,125 @@
+"""End to end through LeRobot's own command-line tools, in subprocesses, offline.
+
+lerobot-train --policy.type=cot (no plugin flag) on a locally built 96x96 dataset, then
+lerobot-eval --policy.path=... --env.type=pusht for a short episode, then --resume.
+"""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from helpers import make_tiny_dataset
+
+pytestmark = pytest.mark.e2e
+
+BIN = Path(sys.executable).parent
+SMALL = [
+    "--policy.down_dims=[16,32]",
+    "--policy.kernel_size=3",
+    "--policy.n_groups=4",
+    "--policy.time_embed_dim=16",
+    "--policy.spatial_softmax_num_keypoints=8",
+    "--policy.pca_components=8",
+    "--policy.num_clusters=4",
+]
+
+
+def run(cmd, env, timeout=600):
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"{cmd[0]} failed ({proc.returncode}):\n{out[-6000:]}"
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("e2e")
+    make_tiny_dataset(tmp / "ds", repo_id="local/e2e_pusht", image_hw=(96, 96), n_episodes=3, episode_len=20)
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_LEROBOT_HOME": str(tmp / "home"),
+        "WANDB_MODE": "disabled",
+    }
+    out = run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=cot",
+            "--dataset.repo_id=local/e2e_pusht",
+            f"--dataset.root={tmp / 'ds'}",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            "--wandb.enable=false",
+            "--steps=4",
+            "--batch_size=8",
+            "--save_freq=4",
+            "--log_freq=1",
+            "--num_workers=0",
+            f"--output_dir={tmp / 'out'}",
+            *SMALL,
+        ],
+        env,
+    )
+    return tmp, env, out
+
+
+def test_train_finds_the_plugin_and_logs_coupling_stats(trained):
+    tmp, _, out = trained
+    assert "COT: fitting the condition coupler" in out
+    assert re.search(r"step:4 .*gamma:\d+\.\d+ cost_before:\d+\.\d+ cost_after:\d+\.\d+", out), out[-3000:]
+    ckpt = tmp / "out" / "checkpoints" / "000004" / "pretrained_model"
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["type"] == "cot" and cfg["coupling"] == "cot"
+    assert (ckpt / "model.safetensors").exists()
+
+
+def test_eval_runs_the_checkpoint_on_pusht(trained):
+    tmp, env, _ = trained
+    ckpt = tmp / "out" / "checkpoints" / "last" / "pretrained_model"
+    out = run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--env.type=pusht",
+            "--env.episode_length=16",
+            "--env.observation_height=96",
+            "--env.observation_width=96",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            "--policy.device=cpu",
+            "--policy.solver=euler",
+            "--policy.num_inference_steps=1",
+            f"--output_dir={tmp / 'eval'}",
+        ],
+        env,
+    )
+    assert "'solver': 'euler'" in out and "'num_inference_steps': 1" in out
+    assert "COT: fitting" not in out  # eval never refits
+    m = re.search(r"Overall Aggregated Metrics:\s*\n.*?'avg_max_reward': ([0-9.e-]+).*'n_episodes': 1", out)
+    assert m, out[-3000:]
+    assert 0.0 <= float(m.group(1)) <= 1.0
+
+
+def test_resume_continues_without_refitting(trained):
+    tmp, env, _ = trained
+    cfg_path = tmp / "out" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    out = run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--config_path={cfg_path}",
+            "--resume=true",
+            "--steps=6",
+            "--log_freq=1",
+        ],
+        env,
+    )
+    assert "COT: fitting" not in out
+    assert re.search(r"step:5 ", out) and re.search(r"step:6 ", out)
+    assert not re.search(r"step:1 ", out)
+    assert (tmp / "out" / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors").exists()

@@ -1,0 +1,278 @@
+"""The COT policy: training forward, inference, EMA, save/load, coupler handling."""
+
+import itertools
+
+import pytest
+import torch
+
+from helpers import config_for, random_batch, tiny_config, training_batches
+from lerobot_cot import coupler_data
+from lerobot_cot.condition_coupler import CouplerFileError
+from lerobot_cot.modeling_cot import CotPolicy, _ema_decay
+
+
+@pytest.fixture
+def cache(tmp_path):
+    return str(tmp_path / "coupler_cache")
+
+
+def real_batch(meta, cfg, n=16):
+    return next(training_batches(meta, cfg, batch_size=n))
+
+
+@pytest.mark.parametrize("ds_name", ["tiny_image_ds", "tiny_state_ds"])
+@pytest.mark.parametrize("coupling", ["cot", "ot", "independent"])
+def test_forward_loss_and_gradients(request, ds_name, coupling, cache):
+    meta = request.getfixturevalue(ds_name)
+    cfg = config_for(meta, coupling=coupling, coupler_cache_dir=cache)
+    policy = CotPolicy(cfg, dataset_meta=meta)
+    batch = real_batch(meta, cfg)
+    loss, info = policy(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    loss.backward()
+    grads = [p.grad for p in policy.model.parameters() if p.requires_grad]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(g.abs().sum() for g in grads) > 0
+    assert all(p.grad is None for p in policy.ema_model.parameters())
+    assert set(info) >= {"gamma", "cost_before", "cost_after"}
+    if coupling == "cot":
+        assert info["gamma"] > 0 and 1 <= info["clusters"] <= 4
+        assert info["cost_after"] <= info["cost_before"] + 1e-9
+    if coupling == "independent":
+        assert info["cost_after"] == info["cost_before"]
+
+
+def test_per_sample_losses(tiny_state_ds, cache):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    batch = real_batch(tiny_state_ds, cfg)
+    torch.manual_seed(3)
+    per_sample, _ = policy(batch, reduction="none")
+    torch.manual_seed(3)
+    mean, _ = policy(batch)
+    assert per_sample.shape == (16,)
+    assert torch.allclose(per_sample.mean(), mean)
+
+
+def test_select_action_refills_every_n_action_steps(tiny_image_ds, cache):
+    cfg = config_for(tiny_image_ds, coupler_cache_dir=cache, n_action_steps=4)
+    policy = CotPolicy(cfg, dataset_meta=tiny_image_ds).eval()
+    calls = []
+    original = policy.predict_action_chunk
+
+    def counted(*a, **k):
+        calls.append(1)
+        return original(*a, **k)
+
+    policy.predict_action_chunk = counted
+    obs = {"observation.state": torch.randn(3, 2), "observation.image": torch.rand(3, 3, 32, 32)}
+    for i in range(9):
+        a = policy.select_action(dict(obs))
+        assert a.shape == (3, 2)
+        assert len(calls) == i // 4 + 1
+    assert policy.last_nfe == 2
+    policy.reset()
+    policy.select_action(dict(obs))
+    assert len(calls) == 4
+
+
+@pytest.mark.parametrize("solver,nfe", [("euler", 1), ("midpoint", 4), ("rk4", 4), ("dopri5", 1)])
+def test_solver_settings_reach_inference(tiny_state_ds, cache, solver, nfe):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, solver=solver, num_inference_steps=nfe)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds).eval()
+    calls = itertools.count()
+    unet_forward = policy.ema_model.unet.forward
+    policy.ema_model.unet.forward = lambda *a, **k: (next(calls), unet_forward(*a, **k))[1]
+    batch = real_batch(tiny_state_ds, cfg, n=2)
+    actions = policy.predict_action_chunk(batch)
+    assert actions.shape == (2, cfg.n_action_steps, 2)
+    used = next(calls)
+    assert used == policy.last_nfe
+    if solver != "dopri5":
+        assert used == nfe
+
+
+def test_save_load_round_trip(tiny_image_ds, cache, tmp_path):
+    cfg = config_for(tiny_image_ds, coupler_cache_dir=cache)
+    policy = CotPolicy(cfg, dataset_meta=tiny_image_ds)
+    # Make the EMA differ from the trained weights so both are checked.
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-2)
+    batches = training_batches(tiny_image_ds, cfg, batch_size=8)
+    for _ in range(3):
+        loss, _ = policy(next(batches))
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        policy.update()
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = CotPolicy.from_pretrained(tmp_path / "ckpt")
+    sd, sd2 = policy.state_dict(), loaded.state_dict()
+    assert sd.keys() == sd2.keys()
+    for k in sd:
+        assert torch.equal(sd[k], sd2[k]), k
+    assert loaded.coupler.is_fitted and int(loaded.num_updates) == 3
+    policy.eval()
+    obs = {"observation.state": torch.randn(2, 2), "observation.image": torch.rand(2, 3, 32, 32)}
+    torch.manual_seed(7)
+    a1 = policy.select_action(dict(obs))
+    torch.manual_seed(7)
+    a2 = loaded.select_action(dict(obs))
+    assert torch.equal(a1, a2)
+
+
+def test_training_loss_goes_down(tiny_state_ds, cache):
+    torch.manual_seed(0)
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, down_dims=(32, 64), time_embed_dim=32)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
+    batches = training_batches(tiny_state_ds, cfg, batch_size=32)
+    losses = []
+    for _ in range(150):
+        loss, _ = policy(next(batches))
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        policy.update()
+        losses.append(loss.item())
+    first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
+    assert last < 0.6 * first, (first, last)
+
+
+def test_ema_follows_the_power_law():
+    cfg = tiny_config(image_hw=None, coupling="independent")
+    assert _ema_decay(cfg, 1) == 0.0
+    d10, d1000 = _ema_decay(cfg, 10), _ema_decay(cfg, 1000)
+    assert d10 == pytest.approx(1 - (1 + 9) ** -0.75)
+    assert 0 < d10 < d1000 < 0.9999
+    assert _ema_decay(cfg, 10**9) == 0.9999
+    policy = CotPolicy(cfg)
+    p0 = [p.clone() for p in policy.ema_model.parameters()]
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.add_(1.0)
+    policy.update()  # decay 0: EMA jumps to the weights
+    assert all(
+        torch.equal(e, p)
+        for e, p in zip(policy.ema_model.parameters(), policy.model.parameters(), strict=True)
+    )
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.add_(1.0)
+    policy.update()  # decay(2) = 1 - 2 ** -0.75
+    d = _ema_decay(cfg, 2)
+    for e, p, q in zip(policy.ema_model.parameters(), policy.model.parameters(), p0, strict=True):
+        assert torch.allclose(e, d * (q + 1) + (1 - d) * p, atol=1e-5)
+
+
+def test_policy_builds_from_config_alone_and_cot_needs_a_coupler():
+    cfg = tiny_config()
+    policy = CotPolicy(cfg)
+    assert not policy.coupler.is_fitted
+    with pytest.raises(RuntimeError, match="coupling='cot' needs a fitted condition coupler"):
+        policy(random_batch(cfg))
+    # Other couplings train without one.
+    cfg2 = tiny_config(coupling="ot")
+    loss, _ = CotPolicy(cfg2)(random_batch(cfg2))
+    assert torch.isfinite(loss)
+
+
+def test_non_finite_batch_is_an_error(tiny_state_ds, cache):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    batch = real_batch(tiny_state_ds, cfg)
+    batch["observation.state"][3, 0, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"non-finite values .* \['observation.state'\] at update 0"):
+        policy(batch)
+    batch = real_batch(tiny_state_ds, cfg)
+    batch["action"][0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match=r"\['action'\]"):
+        policy(batch)
+
+
+def test_identical_conditions_give_finite_loss(tiny_state_ds, cache):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    batch = real_batch(tiny_state_ds, cfg)
+    for k in ("observation.state", "observation.environment_state"):
+        batch[k] = batch[k][:1].expand_as(batch[k]).clone()
+    loss, info = policy(batch)
+    assert torch.isfinite(loss) and info["gamma"] == 0.0 and info["clusters"] == 1
+
+
+def test_coupler_is_cached_not_refit(tiny_state_ds, cache, monkeypatch):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
+    first = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+
+    def no_fit(*a, **k):
+        raise AssertionError("the coupler was refit")
+
+    monkeypatch.setattr(coupler_data, "fit_coupler_on_dataset", no_fit)
+    second = CotPolicy(config_for(tiny_state_ds, coupler_cache_dir=cache), dataset_meta=tiny_state_ds)
+    for k, v in first.coupler.state_dict().items():
+        assert torch.equal(v, second.coupler.state_dict()[k])
+    # Another setting is another cache entry: it must fit.
+    with pytest.raises(AssertionError, match="refit"):
+        CotPolicy(
+            config_for(tiny_state_ds, coupler_cache_dir=cache, num_clusters=3), dataset_meta=tiny_state_ds
+        )
+
+
+def test_coupler_fit_uses_the_whole_dataset(tiny_state_ds, cache):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, num_clusters=0)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    # Block scaling makes each block's total variance over every frame 1 (history included).
+    frames = coupler_data.DatasetFrames(
+        __import__("lerobot.datasets", fromlist=["LeRobotDataset"]).LeRobotDataset(
+            tiny_state_ds.repo_id, root=tiny_state_ds.root
+        ),
+        cfg,
+        tiny_state_ds.stats,
+        batch_size=50,
+        progress=False,
+    )
+    assert frames.num_samples == tiny_state_ds.total_frames == 180
+    feats = torch.cat([policy.coupler.features(im, st) for im, st in frames()])
+    assert feats[:, :4].double().var(0).sum().item() == pytest.approx(1.0, rel=1e-4)
+    assert feats[:, 4:].double().var(0).sum().item() == pytest.approx(1.0, rel=1e-4)
+
+
+def test_coupler_file_from_another_dataset_is_rejected(tiny_state_ds, tiny_image_ds, cache, tmp_path):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
+    CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    cached = next((tmp_path / "coupler_cache").glob("*.safetensors"))
+    # Same features, other settings: the fingerprint differs.
+    cfg_other = config_for(tiny_state_ds, coupler_path=str(cached), coupler_seed=5)
+    with pytest.raises(CouplerFileError, match="fit for another dataset or config"):
+        CotPolicy(cfg_other, dataset_meta=tiny_state_ds)
+
+
+def test_checkpoint_coupler_must_match_the_training_dataset(tiny_state_ds, cache, tmp_path, monkeypatch):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
+    CotPolicy(cfg, dataset_meta=tiny_state_ds).save_pretrained(tmp_path / "ckpt")
+    # Resuming on the same dataset: loads, never refits.
+    monkeypatch.setattr(coupler_data, "fit_coupler_on_dataset", lambda *a, **k: pytest.fail("refit"))
+    CotPolicy.from_pretrained(tmp_path / "ckpt", dataset_meta=tiny_state_ds)
+    # The same checkpoint against other data (other stats -> other fingerprint) is an error.
+    other = type("Meta", (), {})()
+    other.repo_id, other.root = tiny_state_ds.repo_id, tiny_state_ds.root
+    other.total_frames, other.total_episodes = tiny_state_ds.total_frames + 1, tiny_state_ds.total_episodes
+    other.stats = tiny_state_ds.stats
+    with pytest.raises(ValueError, match="was fit on another dataset"):
+        CotPolicy.from_pretrained(tmp_path / "ckpt", dataset_meta=other)
+
+
+def test_inference_input_errors(tiny_image_ds, cache):
+    cfg = config_for(tiny_image_ds, coupler_cache_dir=cache)
+    policy = CotPolicy(cfg, dataset_meta=tiny_image_ds).eval()
+    with pytest.raises(KeyError, match="observation.image"):
+        policy.select_action({"observation.state": torch.randn(1, 2)})
+    with pytest.raises(
+        ValueError, match=r"'observation.image' has shape \(1, 3, 96, 96\); expected \(B, 3, 32, 32\)"
+    ):
+        policy.select_action(
+            {"observation.state": torch.randn(1, 2), "observation.image": torch.rand(1, 3, 96, 96)}
+        )
+    with pytest.raises(ValueError, match=r"'observation.state' has shape \(1, 5\); expected \(B, 2\)"):
+        policy.select_action(
+            {"observation.state": torch.randn(1, 5), "observation.image": torch.rand(1, 3, 32, 32)}
+        )
