@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import numpy as np
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_cot.configuration_cot import CotConfig
+from lerobot_cot.synthetic import make_tiny_dataset  # noqa: F401  (re-exported for the tests)
 
 SMALL_NET = {
     "down_dims": (16, 32),
@@ -18,58 +16,6 @@ SMALL_NET = {
     "spatial_softmax_num_keypoints": 8,
     "vision_backbone": "resnet18",
 }
-
-
-def make_tiny_dataset(
-    root: Path,
-    repo_id: str = "local/tiny_pusht",
-    n_episodes: int = 4,
-    episode_len: int = 24,
-    image_hw: tuple[int, int] | None = (32, 32),
-    env_state: bool = False,
-    seed: int = 0,
-):
-    """A Push-T-shaped LeRobotDataset: 2-D state and action, optional image / environment state.
-
-    The action is a deterministic function of the state plus a per-episode mode (+/-), so a policy can
-    learn it and the data has two modes per observation region.
-    """
-    from lerobot.datasets import LeRobotDataset
-
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
-        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
-    }
-    if image_hw is not None:
-        features["observation.image"] = {
-            "dtype": "image",
-            "shape": (image_hw[0], image_hw[1], 3),
-            "names": ["height", "width", "channels"],
-        }
-    if env_state:
-        features["observation.environment_state"] = {"dtype": "float32", "shape": (4,), "names": None}
-    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(seed)
-    for ep in range(n_episodes):
-        pos = rng.uniform(100, 400, size=2).astype(np.float32)
-        sign = 1.0 if ep % 2 == 0 else -1.0
-        for _ in range(episode_len):
-            action = (pos + sign * np.array([20.0, -10.0], dtype=np.float32)).astype(np.float32)
-            frame = {"observation.state": pos.copy(), "action": action, "task": "push"}
-            if image_hw is not None:
-                img = np.zeros((image_hw[0], image_hw[1], 3), dtype=np.uint8)
-                r = int(pos[1] / 512 * (image_hw[0] - 4))
-                c = int(pos[0] / 512 * (image_hw[1] - 4))
-                img[r : r + 4, c : c + 4] = (255, 128 + 60 * int(sign), 0)
-                img += rng.integers(0, 20, size=img.shape, dtype=np.uint8)
-                frame["observation.image"] = img
-            if env_state:
-                frame["observation.environment_state"] = np.concatenate([pos, pos[::-1]]).astype(np.float32)
-            ds.add_frame(frame)
-            pos = (pos + 0.3 * (action - pos) + rng.normal(0, 1, 2)).astype(np.float32)
-        ds.save_episode()
-    ds.finalize()
-    return ds
 
 
 def tiny_config(

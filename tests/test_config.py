@@ -1,35 +1,62 @@
 """Config validation: every bad value is a clear error that names the field."""
 
+import dataclasses
+
 import pytest
 from lerobot.configs import FeatureType, PolicyFeature
 
 from helpers import tiny_config
-from lerobot_cot.configuration_cot import CotConfig
+from lerobot_cot.configuration_cot import FIELD_RANGES, CotConfig
 from lerobot_cot.modeling_cot import CotPolicy
 
+BAD_VALUES = [
+    ("coupling", "sinkhorn"),
+    ("solver", "heun"),
+    ("num_inference_steps", 0),
+    ("gamma", "large"),
+    ("gamma", "-2"),
+    ("gamma_ratio", 0.0),
+    ("num_clusters", -1),
+    ("pca_components", 0),
+    ("n_obs_steps", 0),
+    ("horizon", 10),
+    ("n_action_steps", 16),
+    ("down_dims", (16, 30)),
+    ("crop_shape", (0, 5)),
+    ("vision_backbone", "vit_b_16"),
+    ("ema_max_decay", 1.0),
+    ("ema_min_decay", -0.1),
+    ("ode_atol", 0.0),
+    ("ode_rtol", float("nan")),
+    ("ode_max_nfe", 0),
+    ("time_scale", -1.0),
+    ("optimizer_lr", 0.0),
+    ("optimizer_betas", (0.9, 1.0)),
+    ("scheduler_warmup_steps", -1),
+    ("coupler_batch_size", 0),
+]
 
-@pytest.mark.parametrize(
-    "field,value,match",
-    [
-        ("coupling", "sinkhorn", r"`coupling` must be one of \['independent', 'ot', 'cot'\]"),
-        ("solver", "heun", r"`solver` must be one of \['euler', 'midpoint', 'rk4', 'dopri5'\]"),
-        ("num_inference_steps", 0, "num_inference_steps must be >= 1"),
-        ("num_inference_steps", 3, "num_inference_steps=3 is not a multiple of 2"),
-        ("gamma", "large", "`gamma` must be 'auto' or a finite float >= 0"),
-        ("gamma", "-2", "`gamma` must be 'auto' or a finite float >= 0"),
-        ("gamma_ratio", 0.0, "`gamma_ratio` must be a finite float > 0"),
-        ("num_clusters", -1, "`num_clusters` must be an integer >= 0"),
-        ("pca_components", 0, "`pca_components` must be an integer >= 1"),
-        ("horizon", 10, "`horizon` must be a multiple of 2\\*\\*len\\(down_dims\\)=8"),
-        ("n_action_steps", 16, "`n_action_steps` must be <= horizon - n_obs_steps \\+ 1"),
-        ("ema_max_decay", 1.0, "`ema_max_decay` must be in \\[ema_min_decay, 1\\)"),
-        ("ode_atol", 0.0, "`ode_atol` must be > 0"),
-        ("time_scale", -1.0, "`time_scale` must be a finite float > 0"),
-    ],
-)
-def test_bad_values(field, value, match):
-    with pytest.raises(ValueError, match=match):
+
+@pytest.mark.parametrize("field,value", BAD_VALUES)
+def test_bad_values_name_the_field_and_its_range(field, value):
+    with pytest.raises(ValueError) as err:
         CotConfig(device="cpu", **{field: value})
+    msg = str(err.value)
+    assert msg.startswith(f"`{field}` must be {FIELD_RANGES[field]}; got "), msg
+
+
+def test_every_range_is_a_field():
+    names = {f.name for f in dataclasses.fields(CotConfig)}
+    assert set(FIELD_RANGES) <= names
+
+
+def test_nfe_must_suit_the_solver():
+    with pytest.raises(ValueError, match="num_inference_steps=3 is not a multiple of 2"):
+        CotConfig(device="cpu", solver="midpoint", num_inference_steps=3)
+    with pytest.raises(ValueError, match="num_inference_steps=2 is not a multiple of 4"):
+        CotConfig(device="cpu", solver="rk4", num_inference_steps=2)
+    with pytest.raises(ValueError, match="`use_group_norm` must be False when pretrained_backbone_weights"):
+        CotConfig(device="cpu", pretrained_backbone_weights="ResNet18_Weights.IMAGENET1K_V1")
 
 
 def test_midpoint_nfe_must_be_even_but_euler_is_free():

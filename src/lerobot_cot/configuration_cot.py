@@ -19,6 +19,49 @@ from lerobot.utils.constants import OBS_STATE
 from .coupling import COUPLINGS
 from .solvers import SOLVERS, check_solver
 
+_POSITIVE_INTS = (
+    "n_obs_steps",
+    "kernel_size",
+    "n_groups",
+    "time_embed_dim",
+    "spatial_softmax_num_keypoints",
+    "pca_components",
+    "coupler_batch_size",
+    "coupler_in_memory_max_mb",
+    "ode_max_nfe",
+)
+
+# The valid range of every checked field, in words: used by the errors and the README's table.
+FIELD_RANGES: dict[str, str] = {
+    **dict.fromkeys(_POSITIVE_INTS, "an integer >= 1"),
+    "drop_n_last_frames": "an integer >= 0",
+    "coupling": f"one of {list(COUPLINGS)}",
+    "solver": f"one of {list(SOLVERS)}",
+    "num_inference_steps": "an integer >= 1, a multiple of 2 for midpoint and of 4 for rk4",
+    "gamma": "'auto' or a finite float >= 0",
+    "gamma_ratio": "a finite float > 0",
+    "num_clusters": "an integer >= 0 (0 = no clustering), at most the dataset's frames",
+    "ode_atol": "a finite float > 0",
+    "ode_rtol": "a finite float > 0",
+    "time_scale": "a finite float > 0",
+    "vision_backbone": "a torchvision ResNet name (resnet18, resnet34, ...)",
+    "use_group_norm": "False when pretrained_backbone_weights is set",
+    "crop_shape": "None or [H, W] of positive integers within the image size",
+    "down_dims": "a non-empty list of multiples of n_groups",
+    "horizon": "an integer >= 1, a multiple of 2**len(down_dims)",
+    "n_action_steps": "an integer in [1, horizon - n_obs_steps + 1]",
+    "ema_power": "a finite float > 0",
+    "ema_inv_gamma": "a finite float > 0",
+    "ema_min_decay": "a float in [0, 1)",
+    "ema_max_decay": "a float in [ema_min_decay, 1)",
+    "optimizer_lr": "a finite float > 0",
+    "optimizer_betas": "two floats in [0, 1)",
+    "optimizer_eps": "a finite float > 0",
+    "optimizer_weight_decay": "a finite float >= 0",
+    "optimizer_grad_clip_norm": "a finite float >= 0 (0 = no clipping)",
+    "scheduler_warmup_steps": "an integer >= 0",
+}
+
 
 @PreTrainedConfig.register_subclass("cot")
 @dataclass
@@ -87,9 +130,11 @@ class CotConfig(PreTrainedConfig):
         do_mask_loss_for_padding: Leave copy-padded actions past an episode's end out of the loss.
         use_ema: Keep an exponential moving average of the weights, used for inference.
         ema_power, ema_inv_gamma, ema_max_decay, ema_min_decay: EMA decay after ``k`` updates is
-            ``1 - (1 + k / inv_gamma) ** -power`` clamped to [min_decay, max_decay] (Diffusion Policy's
-            power-law warm-up).
-        optimizer_* / scheduler_warmup_steps: AdamW and cosine schedule with linear warm-up.
+            ``1 - (1 + (k - 1) / inv_gamma) ** -power`` clamped to [min_decay, max_decay] (Diffusion
+            Policy's power-law warm-up; 0 at the first update).
+        optimizer_lr, optimizer_betas, optimizer_eps, optimizer_weight_decay, optimizer_grad_clip_norm:
+            AdamW preset (lerobot-train's ``--optimizer.*`` overrides it).
+        scheduler_warmup_steps: Linear warm-up steps of the cosine learning-rate schedule.
     """
 
     # Inputs / outputs
@@ -163,80 +208,69 @@ class CotConfig(PreTrainedConfig):
     def __post_init__(self):
         super().__post_init__()
         self.gamma = str(self.gamma)
-
-        def need(cond: bool, name: str, allowed: str) -> None:
-            if not cond:
-                raise ValueError(f"`{name}` must be {allowed}; got {getattr(self, name)!r}.")
-
-        def positive_int(name: str) -> None:
-            v = getattr(self, name)
-            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an integer >= 1")
-
-        for name in (
-            "n_obs_steps",
-            "horizon",
-            "n_action_steps",
-            "kernel_size",
-            "n_groups",
-            "time_embed_dim",
-            "spatial_softmax_num_keypoints",
-            "pca_components",
-            "coupler_batch_size",
-            "ode_max_nfe",
-            "coupler_in_memory_max_mb",
-        ):
-            positive_int(name)
-        need(self.drop_n_last_frames >= 0, "drop_n_last_frames", "an integer >= 0")
-        need(self.coupling in COUPLINGS, "coupling", f"one of {list(COUPLINGS)}")
-        need(self.solver in SOLVERS, "solver", f"one of {list(SOLVERS)}")
+        if self.crop_shape is not None:
+            self.crop_shape = tuple(self.crop_shape)
+        self.down_dims = tuple(self.down_dims)
+        self.optimizer_betas = tuple(self.optimizer_betas)
+        for name, ok in self._checks().items():
+            if not ok:
+                raise ValueError(f"`{name}` must be {FIELD_RANGES[name]}; got {getattr(self, name)!r}.")
         check_solver(self.solver, self.num_inference_steps)
-        if self.gamma != "auto":
-            try:
-                g = float(self.gamma)
-            except ValueError:
-                g = float("nan")
-            need(math.isfinite(g) and g >= 0, "gamma", "'auto' or a finite float >= 0")
-        need(math.isfinite(self.gamma_ratio) and self.gamma_ratio > 0, "gamma_ratio", "a finite float > 0")
-        need(
-            isinstance(self.num_clusters, int) and self.num_clusters >= 0,
-            "num_clusters",
-            "an integer >= 0 (0 = no clustering)",
+
+    def _checks(self) -> dict[str, bool]:
+        """One validity check per field with a range (FIELD_RANGES says it in words)."""
+
+        def pos_int(v: object) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+        def finite_pos(v: float) -> bool:
+            return isinstance(v, int | float) and math.isfinite(v) and v > 0
+
+        try:
+            g = float("nan") if self.gamma == "auto" else float(self.gamma)
+        except ValueError:
+            g = float("nan")
+        n_down = len(self.down_dims)
+        checks = {name: pos_int(getattr(self, name)) for name in _POSITIVE_INTS}
+        checks.update(
+            {
+                "drop_n_last_frames": isinstance(self.drop_n_last_frames, int)
+                and self.drop_n_last_frames >= 0,
+                "coupling": self.coupling in COUPLINGS,
+                "solver": self.solver in SOLVERS,
+                "num_inference_steps": pos_int(self.num_inference_steps),
+                "gamma": self.gamma == "auto" or (math.isfinite(g) and g >= 0),
+                "gamma_ratio": finite_pos(self.gamma_ratio),
+                "num_clusters": isinstance(self.num_clusters, int) and self.num_clusters >= 0,
+                "ode_atol": finite_pos(self.ode_atol),
+                "ode_rtol": finite_pos(self.ode_rtol),
+                "time_scale": finite_pos(self.time_scale),
+                "vision_backbone": self.vision_backbone.startswith("resnet"),
+                "use_group_norm": not (self.use_group_norm and self.pretrained_backbone_weights),
+                "crop_shape": self.crop_shape is None
+                or (len(self.crop_shape) == 2 and all(pos_int(c) for c in self.crop_shape)),
+                "down_dims": n_down >= 1
+                and all(pos_int(d) and d % self.n_groups == 0 for d in self.down_dims),
+                "horizon": pos_int(self.horizon) and self.horizon % (2**n_down) == 0,
+                "n_action_steps": pos_int(self.n_action_steps)
+                and self.n_action_steps <= self.horizon - self.n_obs_steps + 1,
+                "ema_power": finite_pos(self.ema_power),
+                "ema_inv_gamma": finite_pos(self.ema_inv_gamma),
+                "ema_min_decay": 0 <= self.ema_min_decay < 1,
+                "ema_max_decay": self.ema_min_decay <= self.ema_max_decay < 1,
+                "optimizer_lr": finite_pos(self.optimizer_lr),
+                "optimizer_betas": len(self.optimizer_betas) == 2
+                and all(0 <= b < 1 for b in self.optimizer_betas),
+                "optimizer_eps": finite_pos(self.optimizer_eps),
+                "optimizer_weight_decay": math.isfinite(self.optimizer_weight_decay)
+                and self.optimizer_weight_decay >= 0,
+                "optimizer_grad_clip_norm": math.isfinite(self.optimizer_grad_clip_norm)
+                and self.optimizer_grad_clip_norm >= 0,
+                "scheduler_warmup_steps": isinstance(self.scheduler_warmup_steps, int)
+                and self.scheduler_warmup_steps >= 0,
+            }
         )
-        need(self.ode_atol > 0, "ode_atol", "> 0")
-        need(self.ode_rtol > 0, "ode_rtol", "> 0")
-        need(math.isfinite(self.time_scale) and self.time_scale > 0, "time_scale", "a finite float > 0")
-        need(self.vision_backbone.startswith("resnet"), "vision_backbone", "a torchvision ResNet name")
-        need(
-            not (self.use_group_norm and self.pretrained_backbone_weights),
-            "use_group_norm",
-            "False when pretrained_backbone_weights is set (GroupNorm would ruin pretrained BatchNorm weights)",
-        )
-        need(
-            self.crop_shape is None or (len(self.crop_shape) == 2 and min(self.crop_shape) > 0),
-            "crop_shape",
-            "None or a pair of positive integers",
-        )
-        need(
-            len(self.down_dims) >= 1 and all(d % self.n_groups == 0 for d in self.down_dims),
-            "down_dims",
-            f"a non-empty tuple of multiples of n_groups={self.n_groups}",
-        )
-        need(
-            self.horizon % (2 ** len(self.down_dims)) == 0,
-            "horizon",
-            f"a multiple of 2**len(down_dims)={2 ** len(self.down_dims)}",
-        )
-        need(
-            self.n_action_steps <= self.horizon - self.n_obs_steps + 1,
-            "n_action_steps",
-            f"<= horizon - n_obs_steps + 1 = {self.horizon - self.n_obs_steps + 1}",
-        )
-        for name in ("ema_power", "ema_inv_gamma"):
-            need(getattr(self, name) > 0, name, "> 0")
-        need(0 <= self.ema_min_decay <= self.ema_max_decay < 1, "ema_max_decay", "in [ema_min_decay, 1)")
-        need(self.optimizer_lr > 0, "optimizer_lr", "> 0")
-        need(self.optimizer_weight_decay >= 0, "optimizer_weight_decay", ">= 0")
-        need(self.scheduler_warmup_steps >= 0, "scheduler_warmup_steps", ">= 0")
+        return checks
 
     @property
     def gamma_value(self) -> float | str:
