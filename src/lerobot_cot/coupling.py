@@ -34,13 +34,9 @@ def pairwise_sq_dists(a: Tensor, b: Tensor) -> Tensor:
     """
     a = a.reshape(a.shape[0], -1).double()
     b = b.reshape(b.shape[0], -1).double()
-    # Direct differences, not the |a|^2 - 2ab + |b|^2 expansion: the expansion cancels catastrophically
-    # for (near-)identical rows, which is exactly the case that matters for conditions. Rows are done in
-    # blocks so the (rows, M, D) temporary stays around 16M elements.
-    step = max(1, (1 << 24) // max(1, b.shape[0] * b.shape[1]))
-    return torch.cat(
-        [((a[i : i + step, None, :] - b[None]) ** 2).sum(-1) for i in range(0, a.shape[0], step)]
-    )
+    # Differences, not the |a|^2 - 2ab + |b|^2 expansion (matmul mode), which cancels catastrophically
+    # for (near-)identical rows: exactly the case that matters for conditions. Equal rows give exactly 0.
+    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
 
 
 def auto_gamma(action_cost: Tensor, condition_cost: Tensor, ratio: float) -> float:
@@ -155,14 +151,14 @@ def couple(
     if x0.shape != x1.shape:
         raise ValueError(f"x0 and x1 must have the same shape, got {tuple(x0.shape)} and {tuple(x1.shape)}.")
     n = x0.shape[0]
-    action_cost = pairwise_sq_dists(x0, x1)
     identity = torch.arange(n)
-    action_before = float(action_cost.diagonal().mean())
-
     if coupling == "independent":
-        return CouplingResult(
-            x0, None, identity, 0.0, action_before, action_before, action_before, action_before
-        )
+        # Only the per-pair costs (for the log): no N x N matrix on the hot path.
+        before = float((x0 - x1).flatten(1).double().pow(2).sum(1).mean())
+        return CouplingResult(x0, None, identity, 0.0, before, before, before, before)
+
+    action_cost = pairwise_sq_dists(x0, x1)
+    action_before = float(action_cost.diagonal().mean())
 
     if coupling == "ot":
         # Row i of the plan (noise i) goes to column perm[i] (data perm[i]); invert to align with x1.

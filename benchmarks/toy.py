@@ -1,0 +1,430 @@
+"""The paper's low-dimensional table: CFM vs OT-CFM vs COT-CFM on conditional moons and fork.
+
+Exercises the math modules alone (couplings, flow objective, solvers, condition coupler); nothing
+here touches LeRobot.
+
+Tasks
+- moons: source = ring of 8 Gaussians (radius 5, std sqrt(0.1)); target = two moons (scikit-learn's
+  construction with noise 0.1, scaled by 3 and shifted by -1); the condition c in {0, 1} says which moon.
+- fork (after AdaFlow): source N(0, 1) in 1-D; condition x ~ U[-2, 2]; y = 0 if x <= 0, y = +x or -x
+  with equal probability if x > 0.
+
+Model: MLP of 4 linear layers, 64 units, SELU, input concat(x_t, t, condition) (no embedding of t).
+Adam lr 1e-3, batch 256, constant lr. COT: k-means on the condition (K = 2 by default), gamma auto.
+
+Metric: squared 2-Wasserstein distance (exact OT with POT's emd2 on equal-size sample sets):
+- conditional: per condition value (moons: c = 0, 1 with 1000 samples each; fork: 21 values of x on
+  a grid over [-2, 2] with 500 samples each), then averaged over the condition values;
+- pooled: all generated samples against all target samples, conditions dropped.
+For euler NFE 1 and 2 and dopri5 (atol = rtol = 1e-5; its NFE is reported).
+
+Usage:
+    python benchmarks/toy.py --quick                 # seconds: a few hundred steps, 1 seed
+    python benchmarks/toy.py --out benchmarks/results/toy   # the full run (50,000 steps, 3 seeds)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import ot
+import torch
+from torch import Tensor, nn
+
+from lerobot_cot.condition_coupler import ConditionCoupler, fit_coupler
+from lerobot_cot.coupling import couple
+from lerobot_cot.flow import flow_matching_loss, interpolate
+from lerobot_cot.solvers import integrate
+
+METHODS = {"CFM": "independent", "OT-CFM": "ot", "COT-CFM": "cot"}
+SOLVERS = [("euler", 1), ("euler", 2), ("dopri5", 0)]
+PAPER = {  # W2^2, euler 1 / euler 2 / dopri5 (NFE)
+    "moons": {"CFM": (1.490, 1.094, 0.335, 134), "OT-CFM": (0.777, 0.709, 0.683, 74),
+              "COT-CFM": (0.345, 0.322, 0.253, 62)},
+    "fork": {"CFM": (1.134, 0.575, 0.157, 74), "OT-CFM": (2.678, 0.992, 0.981, 62),
+             "COT-CFM": (0.349, 0.125, 0.072, 74)},
+}  # fmt: skip
+
+
+# ---- tasks -----------------------------------------------------------------------------------------
+
+
+def eight_gaussians(n: int, g: torch.Generator) -> Tensor:
+    k = torch.randint(0, 8, (n,), generator=g).float()
+    centres = 5.0 * torch.stack([torch.cos(k * math.pi / 4), torch.sin(k * math.pi / 4)], 1)
+    return centres + math.sqrt(0.1) * torch.randn(n, 2, generator=g)
+
+
+def moon(c: Tensor, g: torch.Generator) -> Tensor:
+    """Samples of the moon each label of ``c`` (n,) names (scikit-learn's layout), scaled x3, shifted -1."""
+    theta = math.pi * torch.rand(c.shape[0], generator=g)
+    upper = torch.stack([torch.cos(theta), torch.sin(theta)], 1)
+    lower = torch.stack([1 - torch.cos(theta), 0.5 - torch.sin(theta)], 1)
+    x = torch.where(c[:, None] > 0.5, lower, upper) + 0.1 * torch.randn(c.shape[0], 2, generator=g)
+    return 3 * x - 1
+
+
+def fork_target(x: Tensor, g: torch.Generator) -> Tensor:
+    sign = torch.where(torch.rand(x.shape[0], generator=g) < 0.5, -1.0, 1.0)
+    return torch.where(x > 0, sign * x, torch.zeros_like(x))[:, None]
+
+
+@dataclass
+class Task:
+    name: str
+    dim: int
+
+    def conditions(self, n: int, g: torch.Generator) -> Tensor:
+        if self.name == "moons":
+            return torch.randint(0, 2, (n,), generator=g).float()
+        return 4 * torch.rand(n, generator=g) - 2
+
+    def source(self, n: int, g: torch.Generator) -> Tensor:
+        return eight_gaussians(n, g) if self.name == "moons" else torch.randn(n, 1, generator=g)
+
+    def target(self, c: Tensor, g: torch.Generator) -> Tensor:
+        return moon(c, g) if self.name == "moons" else fork_target(c, g)
+
+    def eval_conditions(self) -> list[float]:
+        return [0.0, 1.0] if self.name == "moons" else np.linspace(-2, 2, 21).tolist()
+
+    def eval_samples(self) -> int:
+        return 1000 if self.name == "moons" else 500
+
+
+TASKS = {"moons": Task("moons", 2), "fork": Task("fork", 1)}
+
+
+# ---- model and training ----------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    def __init__(self, dim: int, width: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(dim + 2, width), nn.SELU(),
+            nn.Linear(width, width), nn.SELU(),
+            nn.Linear(width, width), nn.SELU(),
+            nn.Linear(width, dim),
+        )  # fmt: skip
+
+    def forward(self, t: Tensor, x: Tensor, c: Tensor) -> Tensor:
+        return self.net(torch.cat([x, t[:, None], c[:, None]], 1))
+
+
+def make_coupler(task: Task, k: int, seed: int) -> ConditionCoupler:
+    """k-means (K = k) on the scalar condition, fit once on 10,000 draws."""
+    g = torch.Generator().manual_seed(10_000 + seed)
+    c = task.conditions(10_000, g)[:, None]
+    coupler = ConditionCoupler(0, [1], pca_components=1, num_clusters=k)
+    fit_coupler(coupler, lambda: iter([(None, [c])]), 10_000, seed=seed, progress=False)
+    return coupler
+
+
+def train(task: Task, method: str, seed: int, steps: int, k: int = 2, batch: int = 256) -> MLP:
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    g_pair = torch.Generator().manual_seed(seed + 1)  # own stream: every method sees the same data
+    model = MLP(task.dim)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    coupler = make_coupler(task, k, seed) if METHODS[method] == "cot" else None
+    for _ in range(steps):
+        c = task.conditions(batch, g)
+        x1 = task.target(c, g)
+        x0 = task.source(batch, g)
+        cond = coupler(None, [c[:, None]])[0] if coupler is not None else None
+        x0 = couple(x0, x1, METHODS[method], c1=cond, generator=g_pair).x0
+        t = torch.rand(batch, generator=g)
+        loss = flow_matching_loss(model(t, interpolate(x0, x1, t), c), x0, x1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model
+
+
+# ---- evaluation ------------------------------------------------------------------------------------
+
+
+def w2sq(a: Tensor, b: Tensor) -> float:
+    """Exact squared 2-Wasserstein distance between two equal-size empirical measures (POT)."""
+    a64, b64 = a.double().numpy(), b.double().numpy()
+    n = a64.shape[0]
+    w = np.full(n, 1.0 / n)
+    return float(ot.emd2(w, w, ot.dist(a64, b64), numItermax=10_000_000))
+
+
+@torch.no_grad()
+def generate(
+    model: MLP, task: Task, c: Tensor, solver: str, nfe: int, g: torch.Generator
+) -> tuple[Tensor, int]:
+    x0 = task.source(c.shape[0], g)
+    return integrate(lambda t, x: model(t, x, c), x0, solver=solver, num_inference_steps=max(nfe, 1))
+
+
+def evaluate(model: MLP, task: Task, seed: int) -> dict:
+    out = {}
+    for solver, nfe in SOLVERS:
+        g = torch.Generator().manual_seed(20_000 + seed)
+        per, gens, tgts, used = [], [], [], []
+        for cv in task.eval_conditions():
+            c = torch.full((task.eval_samples(),), cv)
+            x, n_used = generate(model, task, c, solver, nfe, g)
+            y = task.target(c, g)
+            per.append(w2sq(x, y))
+            gens.append(x)
+            tgts.append(y)
+            used.append(n_used)
+        key = f"{solver}{nfe}" if solver != "dopri5" else "dopri5"
+        n = task.eval_samples()
+        gi = torch.cat(gens)
+        ti = torch.cat(tgts)
+        # Pooled over conditions: a subsample of equal size keeps emd2's cost matrix small.
+        sel = torch.randperm(gi.shape[0], generator=g)[: min(gi.shape[0], 2 * n)]
+        out[key] = {"conditional": float(np.mean(per)), "pooled": w2sq(gi[sel], ti[sel]),
+                    "nfe": float(np.mean(used))}  # fmt: skip
+    return out
+
+
+@torch.no_grad()
+def trajectories(model: MLP, task: Task, c: Tensor, g: torch.Generator, n_steps: int = 50) -> Tensor:
+    x = task.source(c.shape[0], g)
+    path = [x]
+    for i in range(n_steps):
+        t = torch.full((x.shape[0],), i / n_steps)
+        x = x + model(t, x, c) / n_steps
+        path.append(x)
+    return torch.stack(path)  # (steps + 1, n, dim)
+
+
+# ---- runs ------------------------------------------------------------------------------------------
+
+
+def run(task_name: str, method: str, seed: int, steps: int, k: int = 2) -> tuple[MLP, dict]:
+    task = TASKS[task_name]
+    t0 = time.perf_counter()
+    model = train(task, method, seed, steps, k)
+    res = evaluate(model, task, seed)
+    res["train_s"] = time.perf_counter() - t0
+    return model, res
+
+
+def summarise(results: list[dict]) -> dict:
+    """Mean and sample standard deviation over seeds, per (task, method, K, steps, solver, metric)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["task"], r["method"], r["k"], r["steps"]), []).append(r["metrics"])
+    out = {}
+    for key, ms in groups.items():
+        agg = {}
+        for s in ms[0]:
+            if s == "train_s":
+                continue
+            agg[s] = {
+                m: (float(np.mean([x[s][m] for x in ms])), float(np.std([x[s][m] for x in ms], ddof=1))
+                    if len(ms) > 1 else 0.0)
+                for m in ms[0][s]
+            }  # fmt: skip
+        out["/".join(map(str, key))] = {"seeds": len(ms), **agg}
+    return out
+
+
+def table(summary: dict, task: str, metric: str, steps: int, k_default: int = 2) -> str:
+    rows = ["| method | euler NFE 1 | euler NFE 2 | dopri5 (NFE) | paper: euler 1 / euler 2 / dopri5 (NFE) |",
+            "| --- | --- | --- | --- | --- |"]  # fmt: skip
+    for method in METHODS:
+        s = summary.get(f"{task}/{method}/{k_default if method == 'COT-CFM' else 0}/{steps}")
+        if s is None:
+            continue
+
+        def cell(key: str, s=s) -> str:
+            mean, sd = s[key][metric]
+            return f"{mean:.3f} ± {sd:.3f}"
+
+        p = PAPER[task][method]
+        rows.append(
+            f"| {method} | {cell('euler1')} | {cell('euler2')} | {cell('dopri5')} ({s['dopri5']['nfe'][0]:.0f}) "
+            f"| {p[0]:.3f} / {p[1]:.3f} / {p[2]:.3f} ({p[3]}) |"
+        )
+    return "\n".join(rows)
+
+
+def k_table(summary: dict, task: str, ks: list[int], steps: int) -> str:
+    rows = ["| K | euler NFE 1 | euler NFE 2 | dopri5 |", "| --- | --- | --- | --- |"]
+    for name, key in [("CFM", f"{task}/CFM/0/{steps}"), ("OT-CFM", f"{task}/OT-CFM/0/{steps}")] + [
+        (f"COT K={k}", f"{task}/COT-CFM/{k if k != 2 else 2}/{steps}") for k in ks
+    ]:
+        s = summary.get(key)
+        if s is None:
+            continue
+        rows.append(f"| {name} | " + " | ".join(
+            f"{s[x]['conditional'][0]:.3f} ± {s[x]['conditional'][1]:.3f}" for x in ("euler1", "euler2", "dopri5")
+        ) + " |")  # fmt: skip
+    return "\n".join(rows)
+
+
+def plot(models: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 8))
+    g = torch.Generator().manual_seed(0)
+    for col, method in enumerate(METHODS):
+        for row, task_name in enumerate(("moons", "fork")):
+            ax = axes[row, col]
+            task = TASKS[task_name]
+            model = models.get((task_name, method))
+            if model is None:
+                ax.axis("off")
+                continue
+            if task_name == "moons":
+                for cv, colour in ((0.0, "tab:blue"), (1.0, "tab:orange")):
+                    c = torch.full((300,), cv)
+                    path = trajectories(model, task, c[:60], g)
+                    ax.plot(path[:, :, 0].numpy(), path[:, :, 1].numpy(), color=colour, alpha=0.15, lw=0.7)
+                    x, _ = generate(model, task, c, "euler", 1, g)
+                    ax.scatter(x[:, 0], x[:, 1], s=3, color=colour, label=f"NFE 1, c={int(cv)}")
+                ax.set_title(f"moons: {method}")
+            else:
+                xs = torch.linspace(-2, 2, 400)
+                y, _ = generate(model, task, xs, "euler", 1, g)
+                path = trajectories(model, task, xs[::8], g)
+                ts = torch.linspace(0, 1, path.shape[0])
+                for j in range(path.shape[1]):
+                    ax.plot(
+                        xs[::8][j].item() + 0.15 * ts.numpy(),
+                        path[:, j, 0].numpy(),
+                        color="grey",
+                        alpha=0.3,
+                        lw=0.6,
+                    )
+                ax.scatter(xs, y[:, 0], s=3, color="tab:red", label="NFE 1 samples")
+                ax.plot(xs, torch.where(xs > 0, xs, 0), "k--", lw=0.8)
+                ax.plot(xs, torch.where(xs > 0, -xs, 0), "k--", lw=0.8)
+                ax.set_title(f"fork: {method} (x vs y; grey = flow paths)")
+            ax.legend(loc="lower left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
+def report(out: Path) -> str:
+    """Merge every ``results_<task>.json`` under ``out`` into ``table.md`` and ``toy.png``."""
+    results, steps, ks = [], {}, {}
+    for f in sorted(out.glob("results_*.json")):
+        d = json.loads(f.read_text())
+        results += d["runs"]
+        steps[d["task"]] = (d["steps"], d["k_sweep_steps"], d["seeds"])
+        ks[d["task"]] = d["k_sweep"]
+    summary = summarise(results)
+    lines = []
+    for task, (st, kst, seeds) in steps.items():
+        lines += [f"## {task}: {st} training steps, batch 256, {seeds} seed(s)"]
+        for metric in ("conditional", "pooled"):
+            lines += ["", f"W2^2 {metric} (mean ± sd over seeds):", "", table(summary, task, metric, st)]
+        if ks[task]:
+            lines += [
+                "",
+                f"K sweep ({kst} steps; conditional W2^2):",
+                "",
+                k_table(summary, task, ks[task], kst),
+                "",
+            ]
+    text = "\n".join(lines) + "\n"
+    (out / "table.md").write_text(text)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    models = {}
+    for f in out.glob("model_*.pt"):
+        _, task, method = f.stem.split("_", 2)
+        m = MLP(TASKS[task].dim)
+        m.load_state_dict(torch.load(f))
+        models[(task, method)] = m
+    try:
+        plot(models, out / "toy.png")
+    except ImportError:
+        print("matplotlib is not installed (pip install -e '.[bench]'): no plot")
+    return text
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="a few hundred steps, one seed, moons only")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--tasks", default="moons,fork")
+    p.add_argument("--k-sweep", default="1,2,8,64,256", help="K values for the sweep ('' to skip)")
+    p.add_argument("--k-sweep-steps", type=int, default=None, help="steps for the sweep (default: --steps)")
+    p.add_argument("--k-sweep-seeds", type=int, default=None, help="seeds for the sweep (default: --seeds)")
+    p.add_argument("--report", action="store_true", help="only merge the results under --out")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/toy"))
+    a = p.parse_args()
+    if a.report:
+        print(report(a.out))
+        return
+    torch.set_num_threads(1)
+    steps = a.steps or (400 if a.quick else 50_000)
+    seeds = 1 if a.quick else a.seeds
+    tasks = ["moons"] if a.quick else a.tasks.split(",")
+    ks = [] if a.quick or not a.k_sweep else [int(k) for k in a.k_sweep.split(",")]
+    k_steps = a.k_sweep_steps or steps
+    k_seeds = a.k_sweep_seeds or seeds
+    a.out.mkdir(parents=True, exist_ok=True)
+    for task in tasks:
+        results = []
+        for method in METHODS:
+            for seed in range(seeds):
+                model, res = run(task, method, seed, steps)
+                k = 2 if method == "COT-CFM" else 0
+                results.append(
+                    {"task": task, "method": method, "k": k, "steps": steps, "seed": seed, "metrics": res}
+                )
+                if seed == 0:
+                    torch.save(model.state_dict(), a.out / f"model_{task}_{method}.pt")
+                print(json.dumps(results[-1]), flush=True)
+        sweep = []
+        for k in ks:
+            for seed in range(k_seeds):
+                if k == 2 and k_steps == steps and seed < seeds:
+                    continue  # the main COT runs are K = 2 already
+                _, res = run(task, "COT-CFM", seed, k_steps, k)
+                sweep.append(
+                    {
+                        "task": task,
+                        "method": "COT-CFM",
+                        "k": k,
+                        "steps": k_steps,
+                        "seed": seed,
+                        "metrics": res,
+                    }
+                )
+                print(json.dumps(sweep[-1]), flush=True)
+        if ks and k_steps != steps:
+            # The sweep's own baselines at its step budget, so its rows compare like with like.
+            for method in ("CFM", "OT-CFM"):
+                for seed in range(k_seeds):
+                    _, res = run(task, method, seed, k_steps)
+                    sweep.append(
+                        {
+                            "task": task,
+                            "method": method,
+                            "k": 0,
+                            "steps": k_steps,
+                            "seed": seed,
+                            "metrics": res,
+                        }
+                    )
+                    print(json.dumps(sweep[-1]), flush=True)
+        payload = {"task": task, "steps": steps, "seeds": seeds, "k_sweep": ks, "k_sweep_steps": k_steps,
+                   "runs": results + sweep}  # fmt: skip
+        (a.out / f"results_{task}.json").write_text(json.dumps(payload, indent=1))
+    print(report(a.out))
+
+
+if __name__ == "__main__":
+    main()
