@@ -123,3 +123,70 @@ def test_resume_continues_without_refitting(trained):
     assert re.search(r"step:5 ", out) and re.search(r"step:6 ", out)
     assert not re.search(r"step:1 ", out)
     assert (tmp / "out" / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors").exists()
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    import hashlib
+
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+def test_kill_between_checkpoints_and_resume(tmp_path):
+    """SIGKILL a run after a few checkpoints; --resume=true continues from the last complete one,
+    without refitting the coupler, and leaves the earlier checkpoints untouched."""
+    import signal
+    import time
+
+    make_tiny_dataset(tmp_path / "ds", repo_id="local/kill", image_hw=None, env_state=True, n_episodes=4)
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_LEROBOT_HOME": str(tmp_path / "home"),
+        "WANDB_MODE": "disabled",
+    }
+    out = tmp_path / "out"
+    cmd = [
+        str(BIN / "lerobot-train"), "--policy.type=cot", "--dataset.repo_id=local/kill",
+        f"--dataset.root={tmp_path / 'ds'}", "--policy.push_to_hub=false", "--policy.device=cpu",
+        "--wandb.enable=false", "--steps=400", "--batch_size=8", "--save_freq=5", "--log_freq=1",
+        "--num_workers=0", f"--output_dir={out}", *SMALL,
+    ]  # fmt: skip
+    ckpts = out / "checkpoints"
+    with open(tmp_path / "first.log", "w") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.time() + 300
+        while time.time() < deadline and not (ckpts / "000015").exists():
+            time.sleep(0.05)
+            assert proc.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    last = (ckpts / "last").resolve()
+    last_step = int(last.name)
+    assert last_step >= 15
+    earlier = {d.name: _digest(d) for d in ckpts.iterdir() if d.name != "last" and int(d.name) <= last_step}
+
+    cfg_path = ckpts / "last" / "pretrained_model" / "train_config.json"
+    resumed = run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--config_path={cfg_path}",
+            "--resume=true",
+            f"--steps={last_step + 5}",
+        ],
+        env,
+    )
+    assert "COT: fitting" not in resumed
+    assert re.search(rf"step:{last_step + 1} ", resumed), resumed[-3000:]
+    assert not re.search(r"step:1 ", resumed)
+    assert (ckpts / f"{last_step + 5:06d}" / "pretrained_model" / "model.safetensors").exists()
+    for name, digest in earlier.items():
+        assert _digest(ckpts / name) == digest, f"checkpoint {name} changed on resume"
+    # Every complete checkpoint still loads.
+    from lerobot_cot.modeling_cot import CotPolicy
+
+    for name in earlier:
+        CotPolicy.from_pretrained(ckpts / name / "pretrained_model")

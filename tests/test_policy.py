@@ -276,3 +276,30 @@ def test_inference_input_errors(tiny_image_ds, cache):
         policy.select_action(
             {"observation.state": torch.randn(1, 5), "observation.image": torch.rand(1, 3, 32, 32)}
         )
+
+
+def test_two_cameras_and_a_coupler_fit_by_hand():
+    """Any number of cameras: both go through the encoder and the coupler's PCA block."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_cot.condition_coupler import fit_coupler
+    from lerobot_cot.coupler_data import coupler_blocks
+
+    cfg = tiny_config(image_hw=(24, 24), crop_shape=(20, 20))
+    cfg.input_features["observation.images.wrist"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 24, 24))
+    policy = CotPolicy(cfg)
+    assert policy.coupler.image_dim == 2 * 2 * 3 * 24 * 24
+    batches = [random_batch(cfg, 16, seed=s) for s in range(4)]
+    fit_coupler(policy.coupler, lambda: (coupler_blocks(b, cfg) for b in batches), 64, progress=False)
+    loss, info = policy(batches[0])
+    assert torch.isfinite(loss) and info["clusters"] >= 1
+    assert len(policy.model.rgb_encoder) == 2
+    policy.eval()
+    obs = {k: v[:, -1] for k, v in batches[1].items() if k.startswith("observation")}
+    assert policy.select_action(obs).shape == (16, 2)
+
+
+def test_more_clusters_than_frames_is_an_error(tiny_state_ds, cache):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, num_clusters=500)
+    with pytest.raises(ValueError, match="num_clusters=500 is larger than the 180 frames"):
+        CotPolicy(cfg, dataset_meta=tiny_state_ds)

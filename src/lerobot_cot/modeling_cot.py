@@ -10,16 +10,23 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+import tempfile
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 import einops
 import torch
+from huggingface_hub.constants import CONFIG_NAME, SAFETENSORS_SINGLE_FILE
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d, DiffusionRgbEncoder
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from lerobot.utils.device_utils import resolve_safetensors_device
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file, save_model
 from torch import Tensor, nn
 
 from .configuration_cot import CotConfig
@@ -187,6 +194,54 @@ class CotPolicy(PreTrainedPolicy):
                 "--policy.refit_coupler=true to fit a new one."
             )
         return policy
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """config.json and model.safetensors, each written to a temp file and renamed into place, so a
+        kill mid-write never leaves a half file under the name that loads."""
+        save_directory = Path(save_directory)
+        with tempfile.TemporaryDirectory(dir=save_directory, prefix=".tmp_config_") as tmp:
+            self.config._save_pretrained(Path(tmp))
+            os.replace(Path(tmp) / CONFIG_NAME, save_directory / CONFIG_NAME)
+        target = save_directory / SAFETENSORS_SINGLE_FILE
+        fd, tmp_file = tempfile.mkstemp(dir=save_directory, prefix=f".{target.name}.", suffix=".tmp")
+        os.close(fd)
+        try:
+            if state_dict is None:
+                save_model(self, tmp_file)
+            else:
+                save_file({k: v.contiguous() for k, v in state_dict.items()}, tmp_file)
+            os.replace(tmp_file, target)
+        finally:
+            if os.path.exists(tmp_file):
+                os.remove(tmp_file)
+
+    @classmethod
+    def _load_as_safetensor(
+        cls, model: CotPolicy, model_file: str, map_location: str, strict: bool
+    ) -> CotPolicy:
+        """Load weights; any unreadable file, mismatch with the config, or non-finite tensor is an error
+        naming the file (LeRobot's default only logs missing keys, which would leave a silently wrong
+        policy)."""
+        try:
+            tensors = load_file(model_file, device=resolve_safetensors_device(map_location))
+        except (SafetensorError, OSError) as e:
+            raise ValueError(f"cannot read checkpoint file {model_file}: {e}") from e
+        own = model.state_dict()
+        missing = sorted(set(own) - set(tensors))
+        unexpected = sorted(set(tensors) - set(own))
+        shapes = [f"{k}: {tuple(tensors[k].shape)} in file, {tuple(own[k].shape)} here"
+                  for k in own if k in tensors and tensors[k].shape != own[k].shape]  # fmt: skip
+        if missing or unexpected or shapes:
+            raise ValueError(
+                f"checkpoint file {model_file} does not match this config (was it trained with other "
+                f"network, feature or coupler settings?): missing {missing[:4]}, unexpected {unexpected[:4]}, "
+                f"shape mismatch {shapes[:4]}"
+            )
+        bad = [k for k, t in tensors.items() if t.is_floating_point() and not torch.isfinite(t).all()]
+        if bad:
+            raise ValueError(f"checkpoint file {model_file} holds NaN or inf in {bad[:4]}")
+        model.load_state_dict(tensors, strict=True)
+        return model
 
     # ---- LeRobot hooks ---------------------------------------------------------------------------
 
