@@ -34,6 +34,17 @@ BAD_VALUES = [
     ("optimizer_betas", (0.9, 1.0)),
     ("scheduler_warmup_steps", -1),
     ("coupler_batch_size", 0),
+    ("coupler_in_memory_max_mb", 0),
+    ("kernel_size", 0),
+    ("n_groups", 0),
+    ("time_embed_dim", -4),
+    ("spatial_softmax_num_keypoints", 0),
+    ("drop_n_last_frames", -1),
+    ("ema_power", 0.0),
+    ("ema_inv_gamma", -1.0),
+    ("optimizer_eps", 0.0),
+    ("optimizer_weight_decay", -1e-6),
+    ("optimizer_grad_clip_norm", float("inf")),
 ]
 
 
@@ -45,9 +56,11 @@ def test_bad_values_name_the_field_and_its_range(field, value):
     assert msg.startswith(f"`{field}` must be {FIELD_RANGES[field]}; got "), msg
 
 
-def test_every_range_is_a_field():
+def test_every_range_is_a_field_and_is_tested():
     names = {f.name for f in dataclasses.fields(CotConfig)}
     assert set(FIELD_RANGES) <= names
+    untested = set(FIELD_RANGES) - {f for f, _ in BAD_VALUES} - {"use_group_norm"}  # see below
+    assert not untested, f"add a bad value for {sorted(untested)}"
 
 
 def test_nfe_must_suit_the_solver():

@@ -303,3 +303,12 @@ def test_more_clusters_than_frames_is_an_error(tiny_state_ds, cache):
     cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, num_clusters=500)
     with pytest.raises(ValueError, match="num_clusters=500 is larger than the 180 frames"):
         CotPolicy(cfg, dataset_meta=tiny_state_ds)
+
+
+def test_non_finite_loss_is_an_error_with_the_update(tiny_state_ds, cache, monkeypatch):
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    policy.num_updates.fill_(41)
+    monkeypatch.setattr(policy.model, "velocity", lambda t, x, g: torch.full_like(x, float("inf")))
+    with pytest.raises(FloatingPointError, match="non-finite at update 41"):
+        policy(real_batch(tiny_state_ds, cfg))

@@ -250,6 +250,7 @@ class CotConfig(PreTrainedConfig):
                 "crop_shape": self.crop_shape is None
                 or (len(self.crop_shape) == 2 and all(pos_int(c) for c in self.crop_shape)),
                 "down_dims": n_down >= 1
+                and pos_int(self.n_groups)
                 and all(pos_int(d) and d % self.n_groups == 0 for d in self.down_dims),
                 "horizon": pos_int(self.horizon) and self.horizon % (2**n_down) == 0,
                 "n_action_steps": pos_int(self.n_action_steps)

@@ -154,7 +154,7 @@ def couple(
     identity = torch.arange(n)
     if coupling == "independent":
         # Only the per-pair costs (for the log): no N x N matrix on the hot path.
-        before = float((x0 - x1).flatten(1).double().pow(2).sum(1).mean())
+        before = float((x0.double() - x1.double()).flatten(1).pow(2).sum(1).mean())
         return CouplingResult(x0, None, identity, 0.0, before, before, before, before)
 
     action_cost = pairwise_sq_dists(x0, x1)
