@@ -190,3 +190,30 @@ def test_kill_between_checkpoints_and_resume(tmp_path):
 
     for name in earlier:
         CotPolicy.from_pretrained(ckpts / name / "pretrained_model")
+
+
+def test_two_process_training_fits_the_coupler_once(tmp_path):
+    """torchrun --nproc_per_node=2 lerobot-train on CPU (gloo): rank 0 fits, both ranks use its file."""
+    make_tiny_dataset(tmp_path / "ds", repo_id="local/ddp", image_hw=(32, 32), n_episodes=3, episode_len=20)
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_LEROBOT_HOME": str(tmp_path / "home"),
+        "WANDB_MODE": "disabled",
+    }
+    out = run(
+        [
+            str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train"),
+            "--policy.type=cot", "--dataset.repo_id=local/ddp", f"--dataset.root={tmp_path / 'ds'}",
+            "--policy.push_to_hub=false", "--policy.device=cpu", "--wandb.enable=false", "--steps=3",
+            "--batch_size=4", "--save_freq=3", "--log_freq=1", "--num_workers=0",
+            f"--output_dir={tmp_path / 'out'}", "--policy.crop_shape=[28,28]", *SMALL,
+        ],
+        env,
+    )  # fmt: skip
+    assert "Effective batch size: 4 x 2 = 8" in out
+    assert out.count("COT: fitting the condition coupler") == 1
+    used = re.findall(r"COT: rank (\d) uses the condition coupler (\S+)", out)
+    assert sorted(r for r, _ in used) == ["0", "1"] and len({p for _, p in used}) == 1
+    assert re.search(r"step:3 .*gamma:", out)
+    assert (tmp_path / "out" / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").exists()

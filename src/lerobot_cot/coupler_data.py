@@ -197,4 +197,6 @@ def prepare_coupler(coupler: ConditionCoupler, config: CotConfig, dataset_meta: 
     load_coupler(coupler, path, fingerprint)
     coupler.set_fingerprint(fingerprint)
     logging.info("COT: condition coupler from %s", path)
+    if dist:  # every rank says so (LeRobot silences the INFO log of the other ranks)
+        print(f"COT: rank {rank} uses the condition coupler {path}", flush=True)
     return path
