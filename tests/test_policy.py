@@ -221,7 +221,7 @@ def test_coupler_fit_uses_the_whole_dataset(tiny_state_ds, cache):
     cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, num_clusters=0)
     policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
     # Block scaling makes each block's total variance over every frame 1 (history included).
-    frames = coupler_data.DatasetFrames(
+    frames = coupler_data.DatasetFrames.from_dataset(
         __import__("lerobot.datasets", fromlist=["LeRobotDataset"]).LeRobotDataset(
             tiny_state_ds.repo_id, root=tiny_state_ds.root
         ),
@@ -312,3 +312,28 @@ def test_non_finite_loss_is_an_error_with_the_update(tiny_state_ds, cache, monke
     monkeypatch.setattr(policy.model, "velocity", lambda t, x, g: torch.full_like(x, float("inf")))
     with pytest.raises(FloatingPointError, match="non-finite at update 41"):
         policy(real_batch(tiny_state_ds, cfg))
+
+
+def test_fit_batches_are_normalised_as_the_preprocessor_does(tiny_image_ds, cache):
+    """The coupler fit's fused image normalisation equals LeRobot's NormalizerProcessorStep."""
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_cot.coupler_data import coupler_blocks
+    from lerobot_cot.processor_cot import make_cot_pre_post_processors
+
+    cfg = config_for(tiny_image_ds, coupler_cache_dir=cache)
+    ds = LeRobotDataset(tiny_image_ds.repo_id, root=tiny_image_ds.root)
+    frames = coupler_data.DatasetFrames.from_dataset(
+        ds, cfg, tiny_image_ds.stats, batch_size=10, progress=False
+    )
+    image, states = next(iter(frames()))
+    pre, _ = make_cot_pre_post_processors(cfg, tiny_image_ds.stats)
+    # Samples 0..9 of episode 0: history (max(i-1, 0), i), exactly as LeRobot pads delta_timestamps.
+    idx = [(max(i - 1, 0), i) for i in range(10)]
+    raw = {
+        "observation.image": torch.stack([torch.stack([ds[j]["observation.image"] for j in p]) for p in idx]),
+        "observation.state": torch.stack([torch.stack([ds[j]["observation.state"] for j in p]) for p in idx]),
+    }
+    ref_image, ref_states = coupler_blocks(pre(raw), cfg)
+    assert torch.allclose(image, ref_image, atol=1e-5)
+    assert torch.allclose(states[0], ref_states[0], atol=1e-6)

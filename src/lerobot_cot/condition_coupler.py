@@ -139,7 +139,7 @@ class ConditionCoupler(nn.Module):
 
 
 def _randomized_pca(
-    batches: BatchSource, n: int, d: int, k: int, n_iter: int, seed: int, desc: str
+    batches: BatchSource, n: int, d: int, k: int, n_iter: int, seed: int, desc: str, device: torch.device
 ) -> tuple[Tensor, Tensor, Tensor, float]:
     """Streaming randomized PCA (Halko, Martinsson & Tropp 2011, Alg. 4.4 with power iterations).
 
@@ -148,15 +148,16 @@ def _randomized_pca(
     """
     l_ = min(k + 10, d, n)
     gen = torch.Generator().manual_seed(seed)
-    omega = torch.randn(d, l_, generator=gen)
+    omega = torch.randn(d, l_, generator=gen).to(device)
     n_passes = 2 * n_iter + 2
     bar = tqdm(total=n_passes * n, desc=desc, unit="sample", leave=False)
-    sum_x = torch.zeros(d, dtype=torch.float64)
-    sum_sq = torch.zeros((), dtype=torch.float64)
+    sum_x = torch.zeros(d, dtype=torch.float64, device=device)
+    sum_sq = 0.0
     ys = []
     for image, _ in batches():
-        sum_x += image.sum(0, dtype=torch.float64)
-        sum_sq += image.double().pow(2).sum()
+        sum_x += image.sum(0).double()
+        flat = image.reshape(-1)
+        sum_sq += float(torch.dot(flat, flat))
         ys.append(image @ omega)
         bar.update(image.shape[0])
     mean64 = sum_x / n
@@ -164,23 +165,25 @@ def _randomized_pca(
     total_var = float((sum_sq - n * mean64.pow(2).sum()) / max(n - 1, 1))
     q = torch.linalg.qr(torch.cat(ys) - mean @ omega).Q
 
+    # Centering is folded into the products ((X - 1 m^T) A = X A - 1 (m^T A)) so no centred copy of a
+    # batch is ever made: the passes are bound by one matrix product per batch.
     def left(q_: Tensor) -> Tensor:  # (X - mean)^T Q, (d, l)
-        z = torch.zeros(d, q_.shape[1])
+        z = torch.zeros(d, q_.shape[1], device=device)
         off = 0
         for image, _ in batches():
             b = image.shape[0]
-            z += (image - mean).T @ q_[off : off + b]
+            z.addmm_(image.T, q_[off : off + b])
             off += b
             bar.update(b)
-        return z
+        return z - torch.outer(mean, q_.sum(0))
 
     for _ in range(n_iter):
         z = torch.linalg.qr(left(q)).Q
         ys = []
         for image, _ in batches():
-            ys.append((image - mean) @ z)
+            ys.append(image @ z)
             bar.update(image.shape[0])
-        q = torch.linalg.qr(torch.cat(ys)).Q
+        q = torch.linalg.qr(torch.cat(ys) - mean @ z).Q
     b_mat = left(q).T  # Q^T (X - mean), (l, d)
     bar.close()
     _, s, vt = torch.linalg.svd(b_mat.double(), full_matrices=False)
@@ -209,7 +212,7 @@ def fit_coupler(
     num_samples: int,
     seed: int = 0,
     in_memory_max_bytes: int = 1 << 30,
-    pca_power_iterations: int = 4,
+    pca_power_iterations: int = 3,
     kmeans_n_init: int = 3,
     progress: bool = True,
 ) -> FitReport:
@@ -220,6 +223,22 @@ def fit_coupler(
     streaming randomized PCA that holds only small sketches.
     """
     n, d, k = num_samples, coupler.image_dim, coupler.pca_components
+    # The fit runs where the batches are (a GPU when the source puts them there).
+    first_image, first_states = next(iter(batches()))
+    device = (first_image if first_image is not None else first_states[0]).device
+    home = coupler.pca_mean.device
+    coupler.to(device)
+    try:
+        return _fit(coupler, batches, n, d, k, seed, in_memory_max_bytes, pca_power_iterations, kmeans_n_init,
+                    progress, device)  # fmt: skip
+    finally:
+        coupler.to(home)
+
+
+def _fit(
+    coupler: ConditionCoupler, batches: BatchSource, n: int, d: int, k: int, seed: int, in_memory_max_bytes: int,
+    pca_power_iterations: int, kmeans_n_init: int, progress: bool, device: torch.device,
+) -> FitReport:  # fmt: skip
     if coupler.num_clusters > n:
         raise ValueError(
             f"num_clusters={coupler.num_clusters} is larger than the {n} frames available to fit on."
@@ -240,7 +259,7 @@ def fit_coupler(
         else:
             method = "randomized"
             mean, basis, var, total = _randomized_pca(
-                batches, n, d, k, pca_power_iterations, seed, "coupler: streaming PCA"
+                batches, n, d, k, pca_power_iterations, seed, "coupler: streaming PCA", device
             )
         coupler.pca_mean.copy_(mean)
         coupler.pca_basis.copy_(basis)
@@ -263,7 +282,7 @@ def fit_coupler(
         scales.append(1.0 / math.sqrt(block_var) if block_var > 1e-12 else 1.0)
         off += size
     coupler.block_scale.copy_(torch.tensor(scales))
-    feats = feats * torch.repeat_interleave(coupler.block_scale, torch.tensor(sizes))
+    feats = (feats * torch.repeat_interleave(coupler.block_scale, torch.tensor(sizes, device=device))).cpu()
 
     inertia = 0.0
     if coupler.num_clusters > 0:

@@ -85,27 +85,70 @@ def default_cache_dir() -> Path:
 
 
 class DatasetFrames:
-    """Every frame of a LeRobot dataset held in memory once (images as uint8), served as batches of
-    normalised samples with observation history, in dataset order.
+    """Every frame of a dataset held in memory once (images as uint8), served as batches of normalised
+    samples with observation history, in dataset order: the batch source the coupler fit streams.
 
     History indices are clamped to the episode's first frame, as LeRobot pads ``delta_timestamps``.
+    Batches are normalised on ``device`` (the fit's matrix work follows them there).
     """
 
-    def __init__(self, dataset: Any, config: CotConfig, stats: dict, batch_size: int, progress: bool = True):
+    def __init__(
+        self,
+        frames: dict[str, Tensor],
+        episode_index: Tensor,
+        config: CotConfig,
+        stats: dict,
+        batch_size: int,
+        device: str | torch.device = "cpu",
+    ):
         from lerobot.processor import NormalizerProcessorStep
 
         self.config = config
         self.batch_size = batch_size
+        self.device = torch.device(device)
         self.image_keys = list(config.image_features)
-        self.state_keys = config.coupler_state_keys
-        keys = self.image_keys + self.state_keys
+        keys = self.image_keys + config.coupler_state_keys
+        missing = [k for k in keys if k not in frames]
+        if missing:
+            raise KeyError(f"the dataset has no {missing} (the policy's coupler needs {keys}).")
+        self.frames = {k: frames[k] for k in keys}
         self.normalizer = NormalizerProcessorStep(
-            features={k: config.input_features[k] for k in keys},
+            features={k: config.input_features[k] for k in config.coupler_state_keys},
             norm_map=config.normalization_mapping,
             stats=stats,
+            device=self.device,
         )
+        # Images: uint8 -> normalised in one fused multiply-add per pixel, the same affine map as
+        # NormalizerProcessorStep's MEAN_STD applied to x / 255 (a test checks they agree); on Push-T's
+        # 25,650 x 55,296 history the step's separate ops would dominate the fit.
+        self.image_affine: dict[str, tuple[Tensor, Tensor]] = {}
+        for k in self.image_keys:
+            mode = config.normalization_mapping.get("VISUAL")
+            if getattr(mode, "value", mode) != "MEAN_STD":
+                raise ValueError(
+                    f"the coupler fit supports MEAN_STD image normalisation, got {mode} for {k}."
+                )
+            mean = torch.as_tensor(np.asarray(stats[k]["mean"]), dtype=torch.float32).reshape(-1, 1, 1)
+            std = torch.as_tensor(np.asarray(stats[k]["std"]), dtype=torch.float32).reshape(-1, 1, 1)
+            denom = std + self.normalizer.eps
+            self.image_affine[k] = ((1 / (255 * denom)).to(self.device), (-mean / denom).to(self.device))
+        n = episode_index.shape[0]
+        new_ep = torch.ones(n, dtype=torch.bool)
+        new_ep[1:] = episode_index[1:] != episode_index[:-1]
+        first = torch.nonzero(new_ep).flatten()
+        counts = torch.diff(torch.cat([first, torch.tensor([n])]))
+        self.starts = torch.repeat_interleave(first, counts)  # first frame of each sample's episode
+        self.num_samples = n
+
+    @classmethod
+    def from_dataset(
+        cls, dataset: Any, config: CotConfig, stats: dict, batch_size: int, progress: bool = True,
+        device: str | torch.device = "cpu",
+    ) -> DatasetFrames:  # fmt: skip
+        """Read every frame of a LeRobotDataset once (its own decoding, no observation history)."""
+        keys = list(config.image_features) + config.coupler_state_keys
         n = len(dataset)
-        self.frames: dict[str, Tensor] = {}
+        frames: dict[str, Tensor] = {}
         episode = torch.empty(n, dtype=torch.long)
         # Decoding dominates on real datasets; worker processes only pay off beyond a few thousand frames.
         workers = 0 if n < 4096 else min(4, os.cpu_count() or 1)
@@ -117,22 +160,14 @@ class DatasetFrames:
             b = item["episode_index"].shape[0]
             for k in keys:
                 v = item[k]
-                if k in self.image_keys:  # float [0, 1] -> uint8 keeps 5.7 GB of Push-T history at 0.7 GB
+                if k in config.image_features:  # float [0, 1] -> uint8: Push-T's 25,650 frames in 0.7 GB
                     v = (v * 255).round().clamp(0, 255).to(torch.uint8)
-                if k not in self.frames:
-                    self.frames[k] = torch.empty((n, *v.shape[1:]), dtype=v.dtype)
-                self.frames[k][off : off + b] = v
+                if k not in frames:
+                    frames[k] = torch.empty((n, *v.shape[1:]), dtype=v.dtype)
+                frames[k][off : off + b] = v
             episode[off : off + b] = item["episode_index"]
             off += b
-        # First frame of each sample's episode, for clamping the history.
-        starts = torch.zeros(n, dtype=torch.long)
-        new_ep = torch.ones(n, dtype=torch.bool)
-        new_ep[1:] = episode[1:] != episode[:-1]
-        first = torch.nonzero(new_ep).flatten()
-        counts = torch.diff(torch.cat([first, torch.tensor([n])]))
-        starts = torch.repeat_interleave(first, counts)
-        self.starts = starts
-        self.num_samples = n
+        return cls(frames, episode, config, stats, batch_size, device)
 
     def __call__(self) -> Iterator[tuple[Tensor | None, list[Tensor]]]:
         from lerobot.processor.converters import batch_to_transition, transition_to_batch
@@ -141,11 +176,11 @@ class DatasetFrames:
         for lo in range(0, self.num_samples, self.batch_size):
             idx = torch.arange(lo, min(lo + self.batch_size, self.num_samples))
             hist = torch.maximum(idx[:, None] + offsets[None], self.starts[idx][:, None])  # (b, n_obs)
-            batch = {}
-            for k, v in self.frames.items():
-                x = v[hist]
-                batch[k] = x.float() / 255 if k in self.image_keys else x.float()
-            batch = transition_to_batch(self.normalizer(batch_to_transition(batch)))
+            states = {k: self.frames[k][hist].to(self.device).float() for k in self.config.coupler_state_keys}
+            batch = transition_to_batch(self.normalizer(batch_to_transition(states))) if states else {}
+            for k in self.image_keys:
+                scale, offset = self.image_affine[k]
+                batch[k] = self.frames[k][hist].to(self.device).float().mul_(scale).add_(offset)
             yield coupler_blocks(batch, self.config)
 
 
@@ -156,7 +191,11 @@ def fit_coupler_on_dataset(
     from lerobot.datasets import LeRobotDataset
 
     dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root)
-    frames = DatasetFrames(dataset, config, dataset_meta.stats, config.coupler_batch_size, progress)
+    # The fit's matrix work runs where the policy will (a GPU when there is one); frames stay on the CPU.
+    device = config.device if config.device and torch.device(config.device).type != "mps" else "cpu"
+    frames = DatasetFrames.from_dataset(
+        dataset, config, dataset_meta.stats, config.coupler_batch_size, progress, device=device
+    )
     return fit_coupler(
         coupler,
         frames,
