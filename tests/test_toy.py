@@ -4,33 +4,31 @@ This is the check that fails when COT's pairing ignores the condition (it then e
 sends half the noise to the wrong moon).
 """
 
+import json
+import subprocess
 import sys
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import toy  # noqa: E402
 
 
-def conditional_w2_nfe1(model, task, seed=0):
-    g = torch.Generator().manual_seed(123 + seed)
-    per = []
-    for cv in task.eval_conditions():
-        c = torch.full((600,), cv)
-        x, nfe = toy.generate(model, task, c, "euler", 1, g)
-        assert nfe == 1
-        per.append(toy.w2sq(x, task.target(c, g)))
-    return sum(per) / len(per)
-
-
-def test_cot_beats_cfm_and_ot_cfm_at_nfe1_on_moons():
-    torch.set_num_threads(1)
-    task = toy.TASKS["moons"]
-    w2 = {m: conditional_w2_nfe1(toy.train(task, m, seed=0, steps=400), task) for m in toy.METHODS}
+def test_quick_mode_cot_beats_cfm_and_ot_cfm_at_nfe1_on_moons(tmp_path):
+    """`benchmarks/toy.py --quick`: conditional W2^2 at euler NFE 1, with margins."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "toy.py"), "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    w2 = {r["method"]: r["metrics"]["euler1"]["conditional"] for r in rows}
     assert w2["COT-CFM"] < 0.7 * w2["CFM"], w2
     assert w2["COT-CFM"] < 0.5 * w2["OT-CFM"], w2
+    assert (tmp_path / "table.md").exists()
 
 
 def test_single_cluster_cot_is_ot_cfm():

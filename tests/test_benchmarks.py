@@ -1,0 +1,53 @@
+"""The benchmark scripts' --quick modes run and report sane numbers (the full runs are in benchmarks/)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+
+
+def run(script, *args, timeout=600):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args],
+        capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")], proc.stdout
+
+
+def test_latency_quick():
+    rows, out = run("latency.py", "--quick")
+    (row,) = rows
+    med = row["median_s"]
+    assert set(med) == {"cot euler NFE 1", "cot midpoint NFE 2", "cot midpoint NFE 4",
+                        "diffusion DDPM 100 steps", "diffusion DDIM 10 steps"}  # fmt: skip
+    # 2 network evaluations against 100: even at this tiny size COT must be much faster.
+    assert med["diffusion DDPM 100 steps"] > 5 * med["cot midpoint NFE 2"]
+    assert "DDPM 100 / this" in out
+
+
+def test_train_overhead_quick():
+    rows, out = run("train_overhead.py", "--quick")
+    (row,) = rows
+    assert row["coupling"]["total_s"] > 0 and row["step_s"]["cot"] > 0
+    assert row["coupling_share_of_cot_step"] < 0.5
+    assert "cot / independent" in out
+
+
+@pytest.mark.skipif(not ZARR.exists(), reason="needs ../shared/data (the Push-T demonstrations)")
+def test_coupler_fit_quick(tmp_path):
+    rows, out = run("coupler_fit.py", "--quick", "--out", str(tmp_path))
+    streaming, in_memory = rows
+    assert streaming["mode"] == "streaming" and streaming["pca"] == "randomized"
+    assert streaming["explained_variance_ratio"] == pytest.approx(
+        in_memory["explained_variance_ratio"], rel=0.02
+    )
+    assert streaming["kmeans_inertia_per_sample"] == pytest.approx(
+        in_memory["kmeans_inertia_per_sample"], rel=0.05
+    )
+    assert "Adjusted Rand index" in out
