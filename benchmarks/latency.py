@@ -94,8 +94,13 @@ def measure(size: str, images: bool, batch_size: int, repeats: int, dp_repeats: 
     contenders = {f"cot {s} NFE {n}": make_cot(size, images, s, n) for s, n in COT_SETTINGS}
     contenders.update({f"diffusion {s} {n} steps": make_dp(size, images, s, n) for s, n in DP_SETTINGS})
     batch = obs_batch(batch_size, images)
-    for p in contenders.values():  # warm-up
+    for p in contenders.values():  # warm-up (DDPM-100 warms up on 2 of its steps: the same kernels)
+        steps = getattr(getattr(p, "diffusion", None), "num_inference_steps", None)
+        if steps is not None:
+            p.diffusion.num_inference_steps = min(steps, 2)
         chunk_time(p, batch)
+        if steps is not None:
+            p.diffusion.num_inference_steps = steps
     times: dict[str, list[float]] = {k: [] for k in contenders}
     enc: list[float] = []
     cot_ref = contenders["cot midpoint NFE 2"]
@@ -149,8 +154,11 @@ def main() -> None:
     rows = []
     for size in a.sizes.split(","):
         for obs in a.obs.split(","):
+            if size == "paper" and obs == "state" and "image" in a.obs:
+                continue  # the paper-sized network is timed on images + state only (its slowest case)
             for bs in (int(b) for b in a.batches.split(",")):
-                rows.append(measure(size, obs == "image", bs, a.repeats, a.dp_repeats))
+                dp_repeats = 1 if (size == "paper" and bs > 1) else a.dp_repeats
+                rows.append(measure(size, obs == "image", bs, a.repeats, dp_repeats))
                 print(json.dumps(rows[-1]), flush=True)
     text = f"torch threads: {torch.get_num_threads()}\n\n" + table(rows)
     print(text)

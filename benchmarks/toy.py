@@ -127,7 +127,9 @@ def make_coupler(task: Task, k: int, seed: int) -> ConditionCoupler:
     return coupler
 
 
-def train(task: Task, method: str, seed: int, steps: int, k: int = 2, batch: int = 256) -> MLP:
+def train(
+    task: Task, method: str, seed: int, steps: int, k: int = 2, batch: int = 256, gamma: float | str = "auto"
+) -> MLP:
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     g_pair = torch.Generator().manual_seed(seed + 1)  # own stream: every method sees the same data
@@ -139,7 +141,7 @@ def train(task: Task, method: str, seed: int, steps: int, k: int = 2, batch: int
         x1 = task.target(c, g)
         x0 = task.source(batch, g)
         cond = coupler(None, [c[:, None]])[0] if coupler is not None else None
-        x0 = couple(x0, x1, METHODS[method], c1=cond, generator=g_pair).x0
+        x0 = couple(x0, x1, METHODS[method], c1=cond, gamma=gamma, generator=g_pair).x0
         t = torch.rand(batch, generator=g)
         loss = flow_matching_loss(model(t, interpolate(x0, x1, t), c), x0, x1)
         opt.zero_grad()
@@ -205,10 +207,12 @@ def trajectories(model: MLP, task: Task, c: Tensor, g: torch.Generator, n_steps:
 # ---- runs ------------------------------------------------------------------------------------------
 
 
-def run(task_name: str, method: str, seed: int, steps: int, k: int = 2) -> tuple[MLP, dict]:
+def run(
+    task_name: str, method: str, seed: int, steps: int, k: int = 2, gamma: float | str = "auto"
+) -> tuple[MLP, dict]:
     task = TASKS[task_name]
     t0 = time.perf_counter()
-    model = train(task, method, seed, steps, k)
+    model = train(task, method, seed, steps, k, gamma=gamma)
     res = evaluate(model, task, seed)
     res["train_s"] = time.perf_counter() - t0
     return model, res
@@ -256,8 +260,11 @@ def table(summary: dict, task: str, metric: str, steps: int, k_default: int = 2)
 
 def k_table(summary: dict, task: str, ks: list[int], steps: int) -> str:
     rows = ["| K | euler NFE 1 | euler NFE 2 | dopri5 |", "| --- | --- | --- | --- |"]
+    labels = sorted({key.split("/")[1] for key in summary if key.startswith(f"{task}/COT-CFM")})
     for name, key in [("CFM", f"{task}/CFM/0/{steps}"), ("OT-CFM", f"{task}/OT-CFM/0/{steps}")] + [
-        (f"COT K={k}", f"{task}/COT-CFM/{k if k != 2 else 2}/{steps}") for k in ks
+        (f"{label.replace('COT-CFM', 'COT')} K={k}", f"{task}/{label}/{k}/{steps}")
+        for label in labels
+        for k in ks
     ]:
         s = summary.get(key)
         if s is None:
@@ -317,11 +324,17 @@ def plot(models: dict, out: Path) -> None:
 def report(out: Path) -> str:
     """Merge every ``results_<task>.json`` under ``out`` into ``table.md`` and ``toy.png``."""
     results, steps, ks = [], {}, {}
-    for f in sorted(out.glob("results_*.json")):
+    for f in sorted(out.glob("results_*.json")):  # a task may have a main file and a sweep-only file
         d = json.loads(f.read_text())
         results += d["runs"]
-        steps[d["task"]] = (d["steps"], d["k_sweep_steps"], d["seeds"])
-        ks[d["task"]] = d["k_sweep"]
+        st, kst, seeds = steps.get(d["task"], (0, 0, 0))
+        if not d.get("sweep_only"):
+            st, seeds = d["steps"], d["seeds"]
+        if d["k_sweep"]:
+            kst = d["k_sweep_steps"]
+            ks[d["task"]] = sorted(set(ks.get(d["task"], [])) | set(d["k_sweep"]))
+        steps[d["task"]] = (st, kst, seeds)
+        ks.setdefault(d["task"], [])
     summary = summarise(results)
     lines = []
     for task, (st, kst, seeds) in steps.items():
@@ -362,6 +375,10 @@ def main() -> None:
     p.add_argument("--k-sweep-steps", type=int, default=None, help="steps for the sweep (default: --steps)")
     p.add_argument("--k-sweep-seeds", type=int, default=None, help="seeds for the sweep (default: --seeds)")
     p.add_argument("--report", action="store_true", help="only merge the results under --out")
+    p.add_argument("--sweep-only", action="store_true", help="only the K sweep (and its baselines)")
+    p.add_argument(
+        "--k-sweep-gamma", default="auto", help="gamma of the sweep's COT runs ('auto' or a float)"
+    )
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/toy"))
     a = p.parse_args()
     if a.report:
@@ -373,11 +390,13 @@ def main() -> None:
     tasks = ["moons"] if a.quick else a.tasks.split(",")
     ks = [] if a.quick or not a.k_sweep else [int(k) for k in a.k_sweep.split(",")]
     k_steps = a.k_sweep_steps or steps
+    sweep_gamma = "auto" if a.k_sweep_gamma == "auto" else float(a.k_sweep_gamma)
+    sweep_label = "COT-CFM" if sweep_gamma == "auto" else f"COT-CFM gamma={a.k_sweep_gamma}"
     k_seeds = a.k_sweep_seeds or seeds
     a.out.mkdir(parents=True, exist_ok=True)
     for task in tasks:
         results = []
-        for method in METHODS:
+        for method in [] if a.sweep_only else METHODS:
             for seed in range(seeds):
                 model, res = run(task, method, seed, steps)
                 k = 2 if method == "COT-CFM" else 0
@@ -390,13 +409,13 @@ def main() -> None:
         sweep = []
         for k in ks:
             for seed in range(k_seeds):
-                if k == 2 and k_steps == steps and seed < seeds:
+                if k == 2 and k_steps == steps and seed < seeds and not a.sweep_only:
                     continue  # the main COT runs are K = 2 already
-                _, res = run(task, "COT-CFM", seed, k_steps, k)
+                _, res = run(task, "COT-CFM", seed, k_steps, k, gamma=sweep_gamma)
                 sweep.append(
                     {
                         "task": task,
-                        "method": "COT-CFM",
+                        "method": sweep_label,
                         "k": k,
                         "steps": k_steps,
                         "seed": seed,
@@ -404,7 +423,7 @@ def main() -> None:
                     }
                 )
                 print(json.dumps(sweep[-1]), flush=True)
-        if ks and k_steps != steps:
+        if ks and k_steps != steps and not (a.sweep_only and sweep_gamma != "auto"):
             # The sweep's own baselines at its step budget, so its rows compare like with like.
             for method in ("CFM", "OT-CFM"):
                 for seed in range(k_seeds):
@@ -421,8 +440,10 @@ def main() -> None:
                     )
                     print(json.dumps(sweep[-1]), flush=True)
         payload = {"task": task, "steps": steps, "seeds": seeds, "k_sweep": ks, "k_sweep_steps": k_steps,
-                   "runs": results + sweep}  # fmt: skip
-        (a.out / f"results_{task}.json").write_text(json.dumps(payload, indent=1))
+                   "sweep_only": a.sweep_only, "runs": results + sweep}  # fmt: skip
+        name = f"results_{task}_sweep{'' if sweep_gamma == 'auto' else '_gamma' + a.k_sweep_gamma}.json"
+        name = name if a.sweep_only else f"results_{task}.json"
+        (a.out / name).write_text(json.dumps(payload, indent=1))
     print(report(a.out))
 
 
