@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
+from report import save_report
 
 from lerobot_cot.configuration_cot import CotConfig
 from lerobot_cot.modeling_cot import CotPolicy
@@ -160,12 +161,7 @@ def main() -> None:
                 dp_repeats = 1 if (size == "paper" and bs > 1) else a.dp_repeats
                 rows.append(measure(size, obs == "image", bs, a.repeats, dp_repeats))
                 print(json.dumps(rows[-1]), flush=True)
-    text = f"torch threads: {torch.get_num_threads()}\n\n" + table(rows)
-    print(text)
-    if a.out:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "latency.json").write_text(json.dumps(rows, indent=1))
-        (a.out / "latency.md").write_text(text + "\n")
+    save_report(rows, table(rows), a.out, "latency")
 
 
 if __name__ == "__main__":

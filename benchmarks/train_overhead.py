@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
+from report import save_report
 
 from lerobot_cot.condition_coupler import fit_coupler
 from lerobot_cot.configuration_cot import CotConfig
@@ -134,12 +135,7 @@ def main() -> None:
     for size in a.sizes.split(","):
         rows.append(measure(size, a.batch, a.paper_repeats if size == "paper" else a.repeats, k, pca, hw))
         print(json.dumps(rows[-1]), flush=True)
-    text = f"torch threads: {torch.get_num_threads()}\n\n" + table(rows)
-    print(text)
-    if a.out:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "train_overhead.json").write_text(json.dumps(rows, indent=1))
-        (a.out / "train_overhead.md").write_text(text + "\n")
+    save_report(rows, table(rows), a.out, "train_overhead")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,16 @@ SMALL = [
 ]
 
 
+def offline_env(tmp: Path) -> dict[str, str]:
+    """The subprocesses' environment: no Hub, no wandb, a private HF_LEROBOT_HOME (coupler cache)."""
+    return {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_LEROBOT_HOME": str(tmp / "home"),
+        "WANDB_MODE": "disabled",
+    }
+
+
 def run(cmd, env, timeout=600):
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     out = proc.stdout + proc.stderr
@@ -40,12 +50,7 @@ def run(cmd, env, timeout=600):
 def trained(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("e2e")
     make_tiny_dataset(tmp / "ds", repo_id="local/e2e_pusht", image_hw=(96, 96), n_episodes=3, episode_len=20)
-    env = {
-        **os.environ,
-        "HF_HUB_OFFLINE": "1",
-        "HF_LEROBOT_HOME": str(tmp / "home"),
-        "WANDB_MODE": "disabled",
-    }
+    env = offline_env(tmp)
     out = run(
         [
             str(BIN / "lerobot-train"),
@@ -140,12 +145,7 @@ def test_kill_between_checkpoints_and_resume(tmp_path):
     import time
 
     make_tiny_dataset(tmp_path / "ds", repo_id="local/kill", image_hw=None, env_state=True, n_episodes=4)
-    env = {
-        **os.environ,
-        "HF_HUB_OFFLINE": "1",
-        "HF_LEROBOT_HOME": str(tmp_path / "home"),
-        "WANDB_MODE": "disabled",
-    }
+    env = offline_env(tmp_path)
     out = tmp_path / "out"
     cmd = [
         str(BIN / "lerobot-train"), "--policy.type=cot", "--dataset.repo_id=local/kill",
@@ -195,12 +195,7 @@ def test_kill_between_checkpoints_and_resume(tmp_path):
 def test_two_process_training_fits_the_coupler_once(tmp_path):
     """torchrun --nproc_per_node=2 lerobot-train on CPU (gloo): rank 0 fits, both ranks use its file."""
     make_tiny_dataset(tmp_path / "ds", repo_id="local/ddp", image_hw=(32, 32), n_episodes=3, episode_len=20)
-    env = {
-        **os.environ,
-        "HF_HUB_OFFLINE": "1",
-        "HF_LEROBOT_HOME": str(tmp_path / "home"),
-        "WANDB_MODE": "disabled",
-    }
+    env = offline_env(tmp_path)
     out = run(
         [
             str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train"),

@@ -29,7 +29,6 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -351,7 +350,3 @@ def load_coupler(coupler: ConditionCoupler, path: str | Path, fingerprint: str) 
     if not coupler.is_fitted:
         raise CouplerFileError(f"coupler file {path} holds an unfitted coupler.")
     return json.loads(meta.get("info", "{}"))
-
-
-def report_dict(report: FitReport) -> dict:
-    return {k: (float(v) if isinstance(v, np.floating) else v) for k, v in report.__dict__.items()}

@@ -9,7 +9,6 @@ softmax) per camera and ``DiffusionConditionalUnet1d`` (1-D U-Net with FiLM) as 
 from __future__ import annotations
 
 import copy
-import math
 import os
 import tempfile
 from collections import deque
@@ -403,7 +402,3 @@ class CotPolicy(PreTrainedPolicy):
             actions = self.predict_action_chunk(batch, noise=noise)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
-
-
-def count_parameters(module: nn.Module) -> int:
-    return sum(math.prod(p.shape) for p in module.parameters())
