@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
@@ -88,3 +93,25 @@ def training_batches(meta, config: CotConfig, batch_size: int = 16, seed: int = 
     while True:
         for b in loader:
             yield pre(b)
+
+
+# ---- subprocess runs of LeRobot's command-line tools ------------------------------------------
+
+BIN = Path(sys.executable).parent
+
+
+def offline_env(tmp: Path) -> dict[str, str]:
+    """The subprocesses' environment: no Hub, no wandb, a private HF_LEROBOT_HOME (coupler cache)."""
+    return {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_LEROBOT_HOME": str(tmp / "home"),
+        "WANDB_MODE": "disabled",
+    }
+
+
+def run(cmd, env, timeout=600):
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"{cmd[0]} failed ({proc.returncode}):\n{out[-6000:]}"
+    return out

@@ -51,3 +51,26 @@ def test_coupler_fit_quick(tmp_path):
         in_memory["kmeans_inertia_per_sample"], rel=0.05
     )
     assert "Adjusted Rand index" in out
+
+
+def test_compile_gain_quick(tmp_path):
+    run("compile_gain.py", "--quick", "--out", str(tmp_path))
+    (row,) = json.loads((tmp_path / "compile_gain.json").read_text())
+    assert row["max_abs_diff"] < 1e-4  # compiled sampling computes the same chunk
+    assert row["median_s"]["eager"] > 0 and row["median_s"]["compiled"] > 0
+
+
+@pytest.mark.skipif(not ZARR.exists(), reason="needs ../shared/data (the Push-T demonstrations)")
+def test_pusht_cpu_quick(tmp_path):
+    out = tmp_path / "out"
+    run(
+        "pusht_cpu.py", "--quick", "--methods", "cot,diffusion", "--work", str(tmp_path / "work"),
+        "--dataset-root", str(tmp_path / "ds"), "--out", str(out), timeout=900,
+    )  # fmt: skip
+    res = json.loads((out / "pusht_cpu.json").read_text())
+    names = sorted(r["name"] for r in res["runs"])
+    assert names == ["cot_K4", "cot_s1000", "diffusion_s1000"]
+    for r in res["runs"]:
+        assert r["sweep"]["results"] and all(0 <= x["avg_max_reward"] <= 1 for x in r["sweep"]["results"])
+    assert "| diffusion_s1000 | diffusion | ddpm 100 | 100.0 |" in (out / "nfe_sweep.md").read_text()
+    assert (out / "nfe_sweep.png").exists() and (out / "k_sweep.md").exists()

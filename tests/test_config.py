@@ -113,3 +113,32 @@ def test_cameras_must_share_a_shape():
     cfg.input_features["observation.images.wrist"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 24, 24))
     with pytest.raises(ValueError, match="all cameras must share one shape"):
         cfg.validate_features()
+
+
+def test_configs_folder_parses_with_lerobots_train_parser():
+    """Every configs/*.json loads as LeRobot's TrainPipelineConfig; the image config is the paper's,
+    and the four CPU configs differ only in the method."""
+    import json
+    from pathlib import Path
+
+    import lerobot.policies.diffusion.configuration_diffusion  # noqa: F401  (registers "diffusion")
+    from lerobot.configs.train import TrainPipelineConfig
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    cfgs = {p.stem: TrainPipelineConfig.from_pretrained(p) for p in sorted(root.glob("*.json"))}
+    assert set(cfgs) >= {"pusht_image_cot", *(f"pusht_keypoints_{m}" for m in ("cot", "independent", "ot", "diffusion"))}
+    g = cfgs["pusht_image_cot"]
+    assert (g.policy.type, g.policy.coupling, g.policy.down_dims, g.batch_size) == ("cot", "cot", (512, 1024, 2048), 64)
+    assert (g.policy.optimizer_lr, g.policy.optimizer_weight_decay, g.policy.scheduler_warmup_steps) == (1e-4, 1e-6, 1500)
+    assert (g.policy.num_clusters, g.policy.pca_components, g.policy.solver, g.policy.num_inference_steps) == (
+        64, 100, "midpoint", 2,
+    )
+    assert g.policy.use_ema and "observation.image" in g.policy.input_features
+    raw = {m: json.loads((root / f"pusht_keypoints_{m}.json").read_text()) for m in ("cot", "independent", "ot", "diffusion")}
+    for m, c in raw.items():
+        assert cfgs[f"pusht_keypoints_{m}"].policy.down_dims == (64, 128, 256)
+        assert sorted(c["policy"]["input_features"]) == ["observation.environment_state", "observation.state"]
+        assert {k: v for k, v in c.items() if k not in ("policy", "job_name")} == {
+            k: v for k, v in raw["cot"].items() if k not in ("policy", "job_name")
+        }
+    assert [raw[m]["policy"].get("coupling") for m in ("cot", "independent", "ot")] == ["cot", "independent", "ot"]

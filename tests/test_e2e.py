@@ -5,19 +5,16 @@ lerobot-eval --policy.path=... --env.type=pusht for a short episode, then --resu
 """
 
 import json
-import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from helpers import make_tiny_dataset
+from helpers import BIN, make_tiny_dataset, offline_env, run
 
 pytestmark = pytest.mark.e2e
 
-BIN = Path(sys.executable).parent
 SMALL = [
     "--policy.down_dims=[16,32]",
     "--policy.kernel_size=3",
@@ -27,23 +24,6 @@ SMALL = [
     "--policy.pca_components=8",
     "--policy.num_clusters=4",
 ]
-
-
-def offline_env(tmp: Path) -> dict[str, str]:
-    """The subprocesses' environment: no Hub, no wandb, a private HF_LEROBOT_HOME (coupler cache)."""
-    return {
-        **os.environ,
-        "HF_HUB_OFFLINE": "1",
-        "HF_LEROBOT_HOME": str(tmp / "home"),
-        "WANDB_MODE": "disabled",
-    }
-
-
-def run(cmd, env, timeout=600):
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
-    out = proc.stdout + proc.stderr
-    assert proc.returncode == 0, f"{cmd[0]} failed ({proc.returncode}):\n{out[-6000:]}"
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -337,3 +337,45 @@ def test_fit_batches_are_normalised_as_the_preprocessor_does(tiny_image_ds, cach
     ref_image, ref_states = coupler_blocks(pre(raw), cfg)
     assert torch.allclose(image, ref_image, atol=1e-5)
     assert torch.allclose(states[0], ref_states[0], atol=1e-6)
+
+
+def test_model_card_has_cot_tag_settings_and_eval_metrics(tiny_state_ds, cache, tmp_path, monkeypatch):
+    import json
+    import types
+
+    import huggingface_hub
+
+    monkeypatch.setattr(huggingface_hub.ModelCard, "validate", lambda self, **kw: None)  # a Hub call
+
+    policy = CotPolicy(config_for(tiny_state_ds, coupler_cache_dir=cache, coupling="ot"), dataset_meta=tiny_state_ds)
+    cfg = types.SimpleNamespace(output_dir=tmp_path, steps=10, batch_size=4, seed=0, optimizer=None)
+    card = policy.generate_model_card("local/tiny_state", "cot", None, None, cfg=cfg, dataset_meta=tiny_state_ds)
+    assert "cot" in card.data.tags and "flow-matching" in card.data.tags
+    assert "| `coupling` | `ot` |" in card.text and "local/tiny_state" in card.content
+    assert "## Measured evaluation" not in card.text
+    overall = {"avg_max_reward": 0.8125, "avg_sum_reward": 40.0, "pc_success": 50.0, "n_episodes": 8}
+    (tmp_path / "eval_info.json").write_text(json.dumps({"overall": overall}))
+    card = policy.generate_model_card("local/tiny_state", "cot", None, None, cfg=cfg, dataset_meta=tiny_state_ds)
+    assert "| avg_max_reward | 0.8125 |" in card.text and "| n_episodes | 8 |" in card.text
+
+
+def test_sampler_settings_changed_on_the_policy_config_reach_the_ema_model(tiny_state_ds, cache):
+    policy = CotPolicy(config_for(tiny_state_ds, coupler_cache_dir=cache), dataset_meta=tiny_state_ds).eval()
+    batch = {k: v[:, -1] for k, v in real_batch(tiny_state_ds, policy.config, n=2).items() if k.startswith("obs")}
+    for solver, nfe in (("euler", 1), ("midpoint", 4), ("euler", 3)):
+        policy.config.solver, policy.config.num_inference_steps = solver, nfe
+        policy.reset()
+        policy.predict_action_chunk(batch)
+        assert policy.last_nfe == nfe, (solver, nfe)
+
+
+def test_fitting_the_coupler_leaves_the_global_rng_alone(tiny_image_ds, tmp_path):
+    """A first run (fits the coupler) and a later one (loads it from the cache) start identically."""
+    cfg = lambda: config_for(tiny_image_ds, coupler_cache_dir=str(tmp_path / "c"))  # noqa: E731
+    torch.manual_seed(7)
+    fitted = CotPolicy(cfg(), dataset_meta=tiny_image_ds).state_dict()
+    after_fit = torch.rand(3)
+    torch.manual_seed(7)
+    cached = CotPolicy(cfg(), dataset_meta=tiny_image_ds).state_dict()
+    assert torch.equal(after_fit, torch.rand(3))
+    assert fitted.keys() == cached.keys() and all(torch.equal(fitted[k], cached[k]) for k in fitted)

@@ -140,54 +140,63 @@ class ConditionCoupler(nn.Module):
 def _randomized_pca(
     batches: BatchSource, n: int, d: int, k: int, n_iter: int, seed: int, desc: str, device: torch.device
 ) -> tuple[Tensor, Tensor, Tensor, float]:
-    """Streaming randomized PCA (Halko, Martinsson & Tropp 2011, Alg. 4.4 with power iterations).
+    """Streaming randomized PCA by subspace iteration on the covariance (Halko, Martinsson & Tropp 2011,
+    Alg. 4.4, with Rayleigh-Ritz on the right subspace).
 
-    Holds only (n, l) and (d, l) sketches, l = k + 10; every pass streams the batches once.
-    Returns mean (d,), basis (k, d), explained variances (k,), total variance.
+    ``n_iter`` products ``(X - m)^T (X - m) V``, each ONE pass over the batches (a batch's share
+    ``X_b^T (X_b V)`` needs only that batch), then one pass for the Ritz projection ``(X - m) V``:
+    ``n_iter + 1`` passes, the first also collecting the mean. ``n_iter = 4`` spans the same subspace,
+    ``(X^T X)^4 Omega``, as the two-sided scheme with 3 power iterations (8 passes). Holds (d, l) and
+    (n, l) sketches only, l = k + 10. Returns mean (d,), basis (k, d), explained variances (k,), total
+    variance.
     """
     l_ = min(k + 10, d, n)
     gen = torch.Generator().manual_seed(seed)
-    omega = torch.randn(d, l_, generator=gen).to(device)
-    n_passes = 2 * n_iter + 2
-    bar = tqdm(total=n_passes * n, desc=desc, unit="sample", leave=False)
+    v = torch.randn(d, l_, generator=gen).to(device)
+    bar = tqdm(total=(n_iter + 1) * n, desc=desc, unit="sample", leave=False)
+    shift: Tensor | None = None  # the first batch's mean: products are accumulated about it (float32 safety)
     sum_x = torch.zeros(d, dtype=torch.float64, device=device)
     sum_sq = 0.0
-    ys = []
-    for image, _ in batches():
-        sum_x += image.sum(0).double()
-        flat = image.reshape(-1)
-        sum_sq += float(torch.dot(flat, flat))
-        ys.append(image @ omega)
-        bar.update(image.shape[0])
+
+    def gram_pass(v_: Tensor, first: bool) -> Tensor:
+        """(X - shift)^T (X - shift) V, folding the shift into the products (no centred batch copies)."""
+        nonlocal shift, sum_sq, sum_x
+        z = torch.zeros(d, v_.shape[1], device=device)
+        for image, _ in batches():
+            if shift is None:
+                shift = image.mean(0)
+            if first:
+                sum_x += image.sum(0).double()
+                flat = image.reshape(-1)
+                sum_sq += float(torch.dot(flat, flat))
+            y = image @ v_ - shift @ v_  # (X_b - shift) V
+            z.addmm_(image.T, y).sub_(torch.outer(shift, y.sum(0)))  # (X_b - shift)^T y
+            bar.update(image.shape[0])
+        return z
+
+    z = gram_pass(v, first=True)
     mean64 = sum_x / n
     mean = mean64.float()
     total_var = float((sum_sq - n * mean64.pow(2).sum()) / max(n - 1, 1))
-    q = torch.linalg.qr(torch.cat(ys) - mean @ omega).Q
+    assert shift is not None
+    delta = mean - shift  # (X - m)^T (X - m) = (X - s)^T (X - s) - n (m - s)(m - s)^T
 
-    # Centering is folded into the products ((X - 1 m^T) A = X A - 1 (m^T A)) so no centred copy of a
-    # batch is ever made: the passes are bound by one matrix product per batch.
-    def left(q_: Tensor) -> Tensor:  # (X - mean)^T Q, (d, l)
-        z = torch.zeros(d, q_.shape[1], device=device)
-        off = 0
-        for image, _ in batches():
-            b = image.shape[0]
-            z.addmm_(image.T, q_[off : off + b])
-            off += b
-            bar.update(b)
-        return z - torch.outer(mean, q_.sum(0))
+    def covariance_times(z_: Tensor, v_: Tensor) -> Tensor:
+        return z_ - n * torch.outer(delta, delta @ v_)
 
-    for _ in range(n_iter):
-        z = torch.linalg.qr(left(q)).Q
-        ys = []
-        for image, _ in batches():
-            ys.append(image @ z)
-            bar.update(image.shape[0])
-        q = torch.linalg.qr(torch.cat(ys) - mean @ z).Q
-    b_mat = left(q).T  # Q^T (X - mean), (l, d)
+    v = torch.linalg.qr(covariance_times(z, v)).Q
+    for _ in range(n_iter - 1):
+        v = torch.linalg.qr(covariance_times(gram_pass(v, first=False), v)).Q
+    ys = []
+    for image, _ in batches():
+        ys.append(image @ v)
+        bar.update(image.shape[0])
     bar.close()
-    _, s, vt = torch.linalg.svd(b_mat.double(), full_matrices=False)
+    y = torch.cat(ys) - mean @ v  # (X - m) V, (n, l)
+    _, s, wt = torch.linalg.svd(y.double(), full_matrices=False)
+    basis = (v.double() @ wt.T)[:, :k].T  # Ritz vectors, (k, d)
     var = (s[:k] ** 2 / max(n - 1, 1)).float()
-    return mean, vt[:k].float(), var, total_var
+    return mean, basis.float(), var, total_var
 
 
 def _exact_pca(images: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor, float]:
@@ -211,7 +220,7 @@ def fit_coupler(
     num_samples: int,
     seed: int = 0,
     in_memory_max_bytes: int = 1 << 30,
-    pca_power_iterations: int = 3,
+    pca_power_iterations: int = 4,
     kmeans_n_init: int = 3,
     progress: bool = True,
 ) -> FitReport:

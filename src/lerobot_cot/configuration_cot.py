@@ -125,6 +125,9 @@ class CotConfig(PreTrainedConfig):
         ode_atol, ode_rtol: dopri5 tolerances.
         ode_max_nfe: dopri5 gives up (with an error) after this many evaluations.
         clip_actions: Clip the sampled (normalised) chunk to [-1, 1], the MIN_MAX range.
+        compile_unet: Run the U-Net through ``torch.compile`` when sampling (compiled on the first chunk,
+            which then takes seconds to minutes; later chunks are faster, see benchmarks/README.md).
+            Training is not compiled.
 
     Training:
         do_mask_loss_for_padding: Leave copy-padded actions past an episode's end out of the loss.
@@ -189,6 +192,7 @@ class CotConfig(PreTrainedConfig):
     ode_rtol: float = 1e-5
     ode_max_nfe: int = 1000
     clip_actions: bool = True
+    compile_unet: bool = False
 
     # Training
     do_mask_loss_for_padding: bool = False

@@ -228,7 +228,12 @@ def prepare_coupler(coupler: ConditionCoupler, config: CotConfig, dataset_meta: 
             dataset_meta.repo_id,
             dataset_meta.total_frames,
         )
-        report = fit_coupler_on_dataset(coupler, config, dataset_meta)
+        # the fit must not move the global RNGs: a run that fits and one that loads the cached file
+        # then initialise the network and draw their noise identically
+        np_state = np.random.get_state()
+        with torch.random.fork_rng(devices=[]):
+            report = fit_coupler_on_dataset(coupler, config, dataset_meta)
+        np.random.set_state(np_state)
         logging.info("COT: coupler fit %s", report)
         save_coupler(coupler, path, fingerprint, {"dataset": dataset_meta.repo_id, **report.__dict__})
     if dist:

@@ -103,7 +103,13 @@ class CotModel(nn.Module):
 
     def velocity(self, t: Tensor, x: Tensor, global_cond: Tensor) -> Tensor:
         """``v(t, x | o)`` for flow times ``t`` (B,) in [0, 1] and chunks ``x`` (B, horizon, action_dim)."""
-        return self.unet(x, t * self.config.time_scale, global_cond=global_cond)
+        unet = self.unet
+        if self.config.compile_unet and not self.training:
+            # kept outside the module tree, so state_dict keys and checkpoints are unchanged
+            if self.__dict__.get("_compiled_unet") is None:
+                self.__dict__["_compiled_unet"] = torch.compile(self.unet, dynamic=False)
+            unet = self.__dict__["_compiled_unet"]
+        return unet(x, t * self.config.time_scale, global_cond=global_cond)
 
     def sample(
         self, global_cond: Tensor, noise: Tensor | None = None, generator: torch.Generator | None = None
@@ -157,6 +163,8 @@ class CotPolicy(PreTrainedPolicy):
         self.ema_model: CotModel | None = None
         if config.use_ema:
             self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
+            # one config for both: sampler settings changed on policy.config must reach the EMA copy
+            self.ema_model.config = self.config
         self.coupler = make_coupler(config) if config.coupling == "cot" else None
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
         self.last_nfe: int | None = None
@@ -241,6 +249,45 @@ class CotPolicy(PreTrainedPolicy):
             raise ValueError(f"checkpoint file {model_file} holds NaN or inf in {bad[:4]}")
         model.load_state_dict(tensors, strict=True)
         return model
+
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg: Any | None = None,
+        dataset_meta: Any | None = None,
+    ) -> Any:
+        """LeRobot's card (tags include ``cot``) plus the pairing and sampling settings, and the eval
+        metrics when the run's output folder holds an ``eval_info.json`` (from ``lerobot-eval
+        --output_dir=<train output_dir>``) or an ``nfe_sweep.json``."""
+        tags = sorted(set(tags or []) | {"flow-matching", "optimal-transport"})
+        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg, dataset_meta)
+        c = self.config
+        settings = {
+            "coupling": c.coupling,
+            "gamma": c.gamma,
+            "gamma_ratio": c.gamma_ratio,
+            "num_clusters": c.num_clusters,
+            "pca_components": c.pca_components,
+            "solver": c.solver,
+            "num_inference_steps": c.num_inference_steps,
+            "n_obs_steps": c.n_obs_steps,
+            "horizon": c.horizon,
+            "n_action_steps": c.n_action_steps,
+            "down_dims": list(c.down_dims),
+        }
+        lines = ["", "## COT Policy settings", "", "| setting | value |", "| --- | --- |"]
+        lines += [f"| `{k}` | `{v}` |" for k, v in settings.items()]
+        lines += ["", f"Trained on `{dataset_repo_id}`. Package: `lerobot_policy_cot`."]
+        out_dir = Path(cfg.output_dir) if cfg is not None and getattr(cfg, "output_dir", None) else None
+        metrics = _eval_metrics(out_dir) if out_dir is not None else None
+        if metrics:
+            lines += ["", "## Measured evaluation", "", "| metric | value |", "| --- | --- |"]
+            lines += [f"| {k} | {v} |" for k, v in metrics.items()]
+        card.text = card.text.rstrip() + "\n" + "\n".join(lines) + "\n"
+        return card
 
     # ---- LeRobot hooks ---------------------------------------------------------------------------
 
@@ -402,3 +449,26 @@ class CotPolicy(PreTrainedPolicy):
             actions = self.predict_action_chunk(batch, noise=noise)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
+
+
+def _eval_metrics(out_dir: Path) -> dict[str, str] | None:
+    """Metrics for the model card from lerobot-eval's eval_info.json or an nfe_sweep.json, if present."""
+    import json
+
+    info_file, sweep_file = out_dir / "eval_info.json", out_dir / "nfe_sweep.json"
+    try:
+        if info_file.is_file():
+            overall = json.loads(info_file.read_text()).get("overall", {})
+            keys = ("avg_max_reward", "avg_sum_reward", "pc_success", "n_episodes")
+            return {k: f"{overall[k]:.4g}" for k in keys if isinstance(overall.get(k), int | float)}
+        if sweep_file.is_file():
+            rows = json.loads(sweep_file.read_text())["checkpoints"][0]["results"]
+            return {
+                f"{r['solver']} NFE {r['nfe_per_chunk']:.1f}: avg max coverage / success": (
+                    f"{r['avg_max_reward']:.3f} / {r['success_rate']:.2f} ({r['n_episodes']} episodes)"
+                )
+                for r in rows
+            }
+    except (OSError, ValueError, KeyError, IndexError, TypeError):
+        return None  # a card must never break a push
+    return None

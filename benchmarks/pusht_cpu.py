@@ -1,0 +1,172 @@
+"""Push-T CPU benchmark: COT vs CFM (independent) vs OT-CFM vs LeRobot's Diffusion Policy.
+
+Each method is trained with ``lerobot-train`` from its ``configs/pusht_keypoints_<method>.json`` (keypoint
+observations: ``observation.environment_state`` + ``observation.state``, U-Net (64, 128, 256), batch 64,
+the first 90 human demonstrations), through :mod:`lerobot_cot.fast_data` (the same trainer, sampler and
+batches, served from memory instead of decoding images the policy never reads). Each checkpoint is then
+swept with ``lerobot-cot-nfe-sweep`` on fixed seeds. Runs ``--parallel`` jobs at once, each with
+``--threads`` torch threads.
+
+    python benchmarks/pusht_cpu.py --steps 4000 --out benchmarks/results/pusht
+    python benchmarks/pusht_cpu.py --k-sweep 8,16,32,64,128 --k-steps 2000 --methods '' --out ...
+    python benchmarks/pusht_cpu.py --quick        # a test runs this: a few steps and episodes
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+
+
+def _env(threads: int) -> dict:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    env.setdefault("MUJOCO_GL", "egl")
+    return env
+
+
+def _run(cmd: list[str], log: Path, threads: int) -> float:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env(threads), cwd=ROOT).returncode
+    if rc != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({rc}); see {log}")
+    return time.perf_counter() - t0
+
+
+def train_job(name: str, method: str, a: argparse.Namespace, extra: list[str]) -> dict:
+    out = a.work / "train" / name
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    if not ckpt.is_dir():
+        if out.exists():
+            raise FileExistsError(f"{out} exists without a finished checkpoint; remove it to retrain")
+        cmd = [
+            sys.executable, "-m", "lerobot_cot.fast_data",
+            f"--config_path={ROOT / 'configs' / f'pusht_keypoints_{method}.json'}",
+            f"--dataset.root={a.dataset_root}", f"--output_dir={out}", f"--steps={a.steps_for(name)}",
+            f"--save_freq={a.steps_for(name)}", f"--log_freq={max(1, a.steps_for(name) // 20)}",
+        ] + extra
+        seconds = _run(cmd, a.work / "logs" / f"train_{name}.log", a.threads)
+    else:
+        seconds = float("nan")
+    return {"name": name, "method": method, "checkpoint": str(ckpt), "train_s": seconds, "extra": extra}
+
+
+def sweep_job(job: dict, grid: str | None, a: argparse.Namespace) -> dict:
+    out = a.work / "sweep" / job["name"]
+    done = out / "nfe_sweep.json"
+    if done.is_file() and json.loads(done.read_text())["checkpoints"][0]["path"] == job["checkpoint"]:
+        job["sweep_s"] = float("nan")  # swept by an earlier run of this script
+        job["sweep"] = json.loads(done.read_text())["checkpoints"][0]
+        return job
+    cmd = [
+        sys.executable, "-m", "lerobot_cot.nfe_sweep", job["checkpoint"], f"--out={out}",
+        f"--labels={job['name']}", f"--episodes={a.episodes}", f"--episodes-high-nfe={a.episodes_high_nfe}",
+        f"--seed={a.eval_seed}", f"--batch-size={a.eval_batch}",
+    ] + ([f"--grid={grid}"] if grid else []) + ([f"--episode-length={a.episode_length}"] if a.episode_length else [])
+    job["sweep_s"] = _run(cmd, a.work / "logs" / f"sweep_{job['name']}.log", a.threads)
+    job["sweep"] = json.loads((out / "nfe_sweep.json").read_text())["checkpoints"][0]
+    return job
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--methods", default="cot,independent,ot,diffusion")
+    p.add_argument("--seeds", default="1000", help="training seeds for cot and independent")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--k-sweep", default="", help="num_clusters values for a cot ablation (NFE 1 and 2)")
+    p.add_argument("--k-steps", type=int, default=2000)
+    p.add_argument("--episodes", type=int, default=100, help="episodes at NFE <= 2")
+    p.add_argument("--episodes-high-nfe", type=int, default=50)
+    p.add_argument("--episode-length", type=int, default=None, help="cap episode steps (quick mode)")
+    p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument("--eval-batch", type=int, default=50)
+    p.add_argument("--parallel", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--dataset-root", type=Path, default=ROOT / "outputs" / "datasets" / "pusht_cchi_90")
+    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "pusht_bench")
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args()
+    if a.quick:
+        a.steps, a.k_steps, a.episodes, a.episodes_high_nfe, a.eval_batch = 3, 3, 2, 2, 2
+        a.episode_length = a.episode_length or 20
+        a.k_sweep = a.k_sweep or "4"
+    k_values = [int(k) for k in a.k_sweep.split(",") if k]
+    a.steps_for = lambda name: a.k_steps if name.startswith("cot_K") else a.steps
+
+    if not (a.dataset_root / "meta" / "info.json").is_file():
+        n = 3 if a.quick else 90
+        print(f"converting the first {n} Push-T episodes to {a.dataset_root}", flush=True)
+        _run([sys.executable, "-m", "lerobot_cot.pusht_convert", str(ZARR), str(a.dataset_root),
+              f"--episodes={n}", "--repo-id=local/pusht_cchi_90", "--no-images"], a.work / "logs" / "convert.log", 2)
+
+    seeds = [int(s) for s in a.seeds.split(",")]
+    jobs = []
+    methods = [m for m in a.methods.split(",") if m]
+    # the slowest trainer first, so the parallel lanes finish together
+    methods.sort(key=lambda m: m != "diffusion")
+    for m in methods:
+        for s in (seeds if m in ("cot", "independent") else seeds[:1]):
+            jobs.append((f"{m}_s{s}", m, [f"--seed={s}"]))
+    for k in k_values:
+        jobs.append((f"cot_K{k}", "cot", [f"--policy.num_clusters={k}", f"--seed={seeds[0]}"]))
+
+    t0 = time.perf_counter()
+    def train_and_sweep(job: tuple[str, str, list[str]]) -> dict:
+        trained = train_job(job[0], job[1], a, job[2])
+        print(f"trained {job[0]} in {trained['train_s']:.0f} s", flush=True)
+        swept = sweep_job(trained, "euler:1,midpoint:2" if job[0].startswith("cot_K") else None, a)
+        print(f"swept {job[0]} in {swept['sweep_s']:.0f} s", flush=True)
+        return swept
+
+    with ThreadPoolExecutor(a.parallel) as pool:
+        swept = list(pool.map(train_and_sweep, jobs))
+    total = time.perf_counter() - t0
+
+    result = {
+        "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or platform.platform()}",
+        "torch_threads_per_job": a.threads,
+        "parallel_jobs": a.parallel,
+        "steps": a.steps,
+        "k_steps": a.k_steps,
+        "batch_size": 64,
+        "episodes": [a.episodes, a.episodes_high_nfe],
+        "eval_seed": a.eval_seed,
+        "wall_s": total,
+        "runs": swept,
+    }
+    print(json.dumps({j["name"]: [round(j["train_s"]), round(j["sweep_s"])] for j in swept}))
+    if a.out:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "pusht_cpu.json").write_text(json.dumps(result, indent=1))
+        from lerobot_cot.nfe_sweep import write_report
+
+        main_runs = [j["sweep"] for j in swept if not j["name"].startswith("cot_K")]
+        if main_runs:
+            write_report(main_runs, a.out)
+        k_runs = [j for j in swept if j["name"].startswith("cot_K")]
+        if k_runs:
+            lines = ["| num_clusters | NFE | avg max coverage | success rate |", "| ---: | --- | ---: | ---: |"]
+            for j in k_runs:
+                for r in j["sweep"]["results"]:
+                    lines.append(
+                        f"| {j['name'][5:]} | {r['solver']} {r['nfe_setting']} | {r['avg_max_reward']:.3f} ± "
+                        f"{r['avg_max_reward_sem']:.3f} | {r['success_rate']:.2f} ± {r['success_rate_sem']:.2f} |"
+                    )
+            (a.out / "k_sweep.md").write_text("\n".join(lines) + "\n")
+        print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
