@@ -24,6 +24,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 
@@ -126,7 +128,10 @@ def main() -> None:
     def train_and_sweep(job: tuple[str, str, list[str]]) -> dict:
         trained = train_job(job[0], job[1], a, job[2])
         print(f"trained {job[0]} in {trained['train_s']:.0f} s", flush=True)
-        swept = sweep_job(trained, "euler:1,midpoint:2" if job[0].startswith("cot_K") else None, a)
+        # extra seeds and the K sweep: the NFE 1 and 2 settings only (dopri5 alone costs ~15 min a sweep)
+        extra_seed = not job[0].startswith("cot_K") and not job[0].endswith(f"_s{seeds[0]}")
+        grid = "euler:1,midpoint:2" if job[0].startswith("cot_K") else ("euler:1,euler:2,midpoint:2" if extra_seed else None)
+        swept = sweep_job(trained, grid, a)
         print(f"swept {job[0]} in {swept['sweep_s']:.0f} s", flush=True)
         return swept
 
@@ -152,9 +157,28 @@ def main() -> None:
         (a.out / "pusht_cpu.json").write_text(json.dumps(result, indent=1))
         from lerobot_cot.nfe_sweep import write_report
 
-        main_runs = [j["sweep"] for j in swept if not j["name"].startswith("cot_K")]
-        if main_runs:
-            write_report(main_runs, a.out)
+        first = [j["sweep"] for j in swept if not j["name"].startswith("cot_K") and j["name"].endswith(f"_s{seeds[0]}")]
+        if first:
+            write_report(first, a.out)  # one line per method: its first seed, the full grid
+        by_method: dict[str, list[dict]] = {}
+        for j in swept:
+            if not j["name"].startswith("cot_K"):
+                by_method.setdefault(j["method"], []).append(j)
+        multi = {m: js for m, js in by_method.items() if len(js) > 1}
+        if multi:
+            lines = ["| method | setting | " + " | ".join(f"seed {s}" for s in seeds) + " | mean over seeds |",
+                     "| --- | --- | " + " | ".join("---:" for _ in seeds) + " | ---: |"]  # fmt: skip
+            for m, js in multi.items():
+                for solver, nfe in (("euler", 1), ("euler", 2), ("midpoint", 2)):
+                    vals = []
+                    for j in js:
+                        r = [x for x in j["sweep"]["results"] if (x["solver"], x["nfe_setting"]) == (solver, nfe)]
+                        vals.append(r[0] if r else None)
+                    got = [v["avg_max_reward"] for v in vals if v]
+                    cells = [f"{v['avg_max_reward']:.3f} ± {v['avg_max_reward_sem']:.3f}" if v else "–" for v in vals]
+                    spread = f" ± {np.std(got, ddof=1) / np.sqrt(len(got)):.3f}" if len(got) > 1 else ""
+                    lines.append(f"| {m} | {solver} {nfe} | " + " | ".join(cells) + f" | {np.mean(got):.3f}{spread} |")
+            (a.out / "seeds.md").write_text("\n".join(lines) + "\n")
         k_runs = [j for j in swept if j["name"].startswith("cot_K")]
         if k_runs:
             lines = ["| num_clusters | NFE | avg max coverage | success rate |", "| ---: | --- | ---: | ---: |"]

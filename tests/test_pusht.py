@@ -94,6 +94,18 @@ def test_converter_refuses_bad_input(tmp_path, converted):
         convert(tmp_path, tmp_path / "y")
 
 
+def test_converter_without_images(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_cot.pusht_convert import main
+
+    main([str(ZARR), str(tmp_path / "kp"), "--episodes", "1", "--repo-id", "local/kp", "--no-images"])
+    ds = LeRobotDataset("local/kp", root=tmp_path / "kp")
+    assert "observation.image" not in ds.meta.features and ds.meta.camera_keys == []
+    assert ds.num_frames == int(_zarr()["meta/episode_ends"][0])
+    assert ds[0]["observation.environment_state"].shape == (16,)
+
+
 def test_in_memory_frames_equal_lerobot_dataset(converted):
     from lerobot.datasets import LeRobotDataset
 

@@ -67,15 +67,15 @@ def score_state(env: Any, state: np.ndarray) -> tuple[np.ndarray, float, bool]:
 
 def pusht_features(image_hw: tuple[int, int] | None = (96, 96)) -> dict[str, dict]:
     """The dataset's features; ``image_hw=None`` leaves the camera out (keypoint-only training)."""
-    image = {
-        "observation.image": {
+    image = {}
+    if image_hw is not None:
+        image["observation.image"] = {
             "dtype": "image",
             "shape": (image_hw[0], image_hw[1], 3),
             "names": ["height", "width", "channels"],
         }
-    }
     return {
-        **(image if image_hw is not None else {}),
+        **image,
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "observation.environment_state": {"dtype": "float32", "shape": (16,), "names": None},
         "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
