@@ -46,6 +46,19 @@ def _run(cmd: list[str], log: Path, threads: int) -> float:
     return time.perf_counter() - t0
 
 
+def _logged_train_seconds(log: Path) -> float:
+    """Training wall time from the tqdm bar of an earlier run's log (NaN if absent)."""
+    import re
+
+    if not log.is_file():
+        return float("nan")
+    found = re.findall(r"\| (\d+)/\1 \[(?:(\d+):)?(\d+):(\d+)<", log.read_text(errors="replace"))
+    if not found:
+        return float("nan")
+    _, h, m, sec = found[-1]
+    return int(h or 0) * 3600 + int(m) * 60 + int(sec)
+
+
 def train_job(name: str, method: str, a: argparse.Namespace, extra: list[str]) -> dict:
     out = a.work / "train" / name
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
@@ -60,7 +73,7 @@ def train_job(name: str, method: str, a: argparse.Namespace, extra: list[str]) -
         ] + extra
         seconds = _run(cmd, a.work / "logs" / f"train_{name}.log", a.threads)
     else:
-        seconds = float("nan")
+        seconds = _logged_train_seconds(a.work / "logs" / f"train_{name}.log")
     return {"name": name, "method": method, "checkpoint": str(ckpt), "train_s": seconds, "extra": extra}
 
 
@@ -151,7 +164,7 @@ def main() -> None:
         "wall_s": total,
         "runs": swept,
     }
-    print(json.dumps({j["name"]: [round(j["train_s"]), round(j["sweep_s"])] for j in swept}))
+    print(json.dumps({j["name"]: [j["train_s"], j["sweep_s"]] for j in swept}))  # NaN: done by an earlier run
     if a.out:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "pusht_cpu.json").write_text(json.dumps(result, indent=1))
