@@ -60,6 +60,7 @@ def _logged_train_seconds(log: Path) -> float:
 
 
 def train_job(name: str, method: str, a: argparse.Namespace, extra: list[str]) -> dict:
+    steps = a.k_steps if name.startswith("cot_K") else a.steps
     out = a.work / "train" / name
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     if not ckpt.is_dir():
@@ -68,8 +69,8 @@ def train_job(name: str, method: str, a: argparse.Namespace, extra: list[str]) -
         cmd = [
             sys.executable, "-m", "lerobot_cot.fast_data",
             f"--config_path={ROOT / 'configs' / f'pusht_keypoints_{method}.json'}",
-            f"--dataset.root={a.dataset_root}", f"--output_dir={out}", f"--steps={a.steps_for(name)}",
-            f"--save_freq={a.steps_for(name)}", f"--log_freq={max(1, a.steps_for(name) // 20)}",
+            f"--dataset.root={a.dataset_root}", f"--output_dir={out}", f"--steps={steps}",
+            f"--save_freq={steps}", f"--log_freq={max(1, steps // 20)}",
         ] + extra
         seconds = _run(cmd, a.work / "logs" / f"train_{name}.log", a.threads)
     else:
@@ -118,7 +119,6 @@ def main() -> None:
         a.episode_length = a.episode_length or 20
         a.k_sweep = a.k_sweep or "4"
     k_values = [int(k) for k in a.k_sweep.split(",") if k]
-    a.steps_for = lambda name: a.k_steps if name.startswith("cot_K") else a.steps
 
     if not (a.dataset_root / "meta" / "info.json").is_file():
         n = 3 if a.quick else 90

@@ -142,7 +142,7 @@ def test_in_memory_frames_equal_lerobot_dataset(converted):
 SMALL_KP = ["--policy.down_dims=[16,32]", "--policy.kernel_size=3", "--policy.n_groups=4"]
 
 
-def _train(config: str, tmp: Path, converted: Path, env: dict, *extra: str, fast: bool = False) -> str:
+def _train(config: str, converted: Path, env: dict, *extra: str, fast: bool = False) -> str:
     cmd = [sys.executable, "-m", "lerobot_cot.fast_data"] if fast else [str(BIN / "lerobot-train")]
     return run(
         cmd
@@ -159,12 +159,26 @@ def _train(config: str, tmp: Path, converted: Path, env: dict, *extra: str, fast
     )
 
 
+def _eval_keypoints(ckpt: Path, out: Path, env: dict, episodes: int, length: int) -> dict:
+    """lerobot-eval on gym-pusht's keypoint observations; returns eval_info.json's overall metrics."""
+    run(
+        [
+            str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=pusht",
+            "--env.obs_type=environment_state_agent_pos", f"--env.episode_length={length}",
+            f"--eval.n_episodes={episodes}", f"--eval.batch_size={episodes}", "--eval.use_async_envs=false",
+            f"--output_dir={out}",
+        ],
+        env,
+    )  # fmt: skip
+    return json.loads((out / "eval_info.json").read_text())["overall"]
+
+
 @pytest.fixture(scope="module")
 def cot_run(tmp_path_factory, converted):
     tmp = tmp_path_factory.mktemp("pusht_cot")
     env = offline_env(tmp)
     out = _train(
-        "pusht_keypoints_cot.json", tmp, converted, env, "--steps=3", "--save_freq=3",
+        "pusht_keypoints_cot.json", converted, env, "--steps=3", "--save_freq=3",
         f"--output_dir={tmp / 'out'}", "--policy.num_clusters=4", *SMALL_KP,
     )
     return tmp, env, out
@@ -180,22 +194,8 @@ def test_config_trains_and_evaluates(cot_run):
         "observation.environment_state",
         "observation.state",
     ]
-    ev = run(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={ckpt}",
-            "--env.type=pusht",
-            "--env.obs_type=environment_state_agent_pos",
-            "--env.episode_length=20",
-            "--eval.n_episodes=2",
-            "--eval.batch_size=2",
-            "--eval.use_async_envs=false",
-            f"--output_dir={tmp / 'eval'}",
-        ],
-        env,
-    )
-    info = json.loads((tmp / "eval" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["avg_max_reward"] <= 1.0, ev[-2000:]
+    overall = _eval_keypoints(ckpt, tmp / "eval", env, episodes=2, length=20)
+    assert overall["n_episodes"] == 2 and 0.0 <= overall["avg_max_reward"] <= 1.0
 
 
 def test_nfe_sweep_measures_nfe_and_writes_report(cot_run):
@@ -221,7 +221,7 @@ def test_nfe_sweep_measures_nfe_and_writes_report(cot_run):
 def test_diffusion_config_and_its_step_sweep(tmp_path, converted):
     env = offline_env(tmp_path)
     _train(
-        "pusht_keypoints_diffusion.json", tmp_path, converted, env, "--steps=2", "--save_freq=2",
+        "pusht_keypoints_diffusion.json", converted, env, "--steps=2", "--save_freq=2",
         f"--output_dir={tmp_path / 'out'}", *SMALL_KP, fast=True,
     )
     ckpt = tmp_path / "out" / "checkpoints" / "last" / "pretrained_model"
@@ -246,7 +246,7 @@ def test_resume_from_saved_train_config_continues_the_loss(tmp_path, converted):
 
     env = offline_env(tmp_path)
     straight = _train(
-        "pusht_keypoints_cot.json", tmp_path, converted, env, "--steps=40", "--save_freq=20",
+        "pusht_keypoints_cot.json", converted, env, "--steps=40", "--save_freq=20",
         f"--output_dir={tmp_path / 'a'}", "--policy.num_clusters=4", "--policy.optimizer_lr=3e-3",
         "--policy.scheduler_warmup_steps=0", "--batch_size=32", *SMALL_KP,
     )
@@ -304,7 +304,7 @@ def test_hub_push_uploads_the_folder_that_loads_and_evaluates(tmp_path, converte
     captured.mkdir()
     env = {**env, "PYTHONPATH": f"{shim}:{env.get('PYTHONPATH', '')}"}
     _train(
-        "pusht_keypoints_cot.json", tmp_path, converted, env, "--steps=2", "--save_freq=2",
+        "pusht_keypoints_cot.json", converted, env, "--steps=2", "--save_freq=2",
         f"--output_dir={tmp_path / 'out'}", "--policy.num_clusters=4", *SMALL_KP,
         "--policy.push_to_hub=true", "--policy.repo_id=someone/cot_pusht_test",
     )
@@ -319,13 +319,5 @@ def test_hub_push_uploads_the_folder_that_loads_and_evaluates(tmp_path, converte
 
     a, b = load_file(captured / "model.safetensors"), load_file(local / "model.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    run(
-        [
-            str(BIN / "lerobot-eval"), f"--policy.path={captured}", "--env.type=pusht",
-            "--env.obs_type=environment_state_agent_pos", "--env.episode_length=8", "--eval.n_episodes=1",
-            "--eval.batch_size=1", "--eval.use_async_envs=false", f"--output_dir={tmp_path / 'eval'}",
-        ],
-        env,
-    )
-    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+    assert _eval_keypoints(captured, tmp_path / "eval", env, episodes=1, length=8)["n_episodes"] == 1
 
