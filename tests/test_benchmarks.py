@@ -74,3 +74,17 @@ def test_pusht_cpu_quick(tmp_path):
         assert r["sweep"]["results"] and all(0 <= x["avg_max_reward"] <= 1 for x in r["sweep"]["results"])
     assert "| diffusion_s1000 | diffusion | ddpm 100 | 100.0 |" in (out / "nfe_sweep.md").read_text()
     assert (out / "nfe_sweep.png").exists() and (out / "k_sweep.md").exists()
+
+
+def test_maze_quick(tmp_path):
+    out = tmp_path / "out"
+    _, stdout = run("maze.py", "--quick", "--work", str(tmp_path / "work"), "--out", str(out), timeout=900)
+    res = json.loads((out / "maze_eval.json").read_text())["checkpoints"]
+    assert [(c["label"], c["coupling"]) for c in res] == [("cot", "cot"), ("independent", "independent")]
+    for c in res:
+        assert [r["nfe_setting"] for r in c["results"]] == [1, 2, 5]
+        assert [r["nfe_per_chunk"] for r in c["results"]] == [1.0, 2.0, 5.0]
+    assert "| independent | independent | euler 5 | 5.0 | 2 |" in stdout
+    for f in ("maze_eval.png", "demos.png", "run.json"):
+        assert (out / f).stat().st_size > 0
+    assert not (out / "maze_paths.npz").exists()  # the paths stay in --work

@@ -99,6 +99,35 @@ def _sem(x: np.ndarray) -> float:
     return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
 
 
+def load_config(path: Path, device: str = "cpu") -> Any:
+    """The policy config of a ``pretrained_model`` folder, pointed at its weights and ``device``."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    import lerobot_cot  # noqa: F401  (registers "cot")
+
+    path = Path(path)
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(f"{path} has no config.json; pass a checkpoint's pretrained_model folder")
+    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg.pretrained_path = path
+    cfg.device = device
+    return cfg
+
+
+def load_for_eval(cfg: Any, path: Path, env_cfg: Any, device: str = "cpu") -> tuple[Any, ...]:
+    """(policy, preprocessor, postprocessor, env preprocessor, env postprocessor), as lerobot-eval builds them."""
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    policy = make_policy(cfg=cfg, env_cfg=env_cfg)
+    policy.eval()
+    pre, post = make_pre_post_processors(
+        policy_cfg=cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
+    )
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=cfg)
+    return policy, pre, post, env_pre, env_post
+
+
 def sweep_checkpoint(
     path: Path,
     grid: str | None = None,
@@ -113,21 +142,13 @@ def sweep_checkpoint(
 ) -> dict:
     """Evaluate one checkpoint over a grid; settings with NFE <= ``low_nfe_max`` get ``n_episodes``."""
     import torch
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.envs.factory import make_env, make_env_config, make_env_pre_post_processors
+    from lerobot.envs.factory import make_env, make_env_config
     from lerobot.envs.utils import close_envs
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot.scripts.lerobot_eval import eval_policy
     from lerobot.utils.random_utils import set_seed
 
-    import lerobot_cot  # noqa: F401  (registers "cot")
-
     path = Path(path)
-    if not (path / "config.json").is_file():
-        raise FileNotFoundError(f"{path} has no config.json; pass a checkpoint's pretrained_model folder")
-    cfg = PreTrainedConfig.from_pretrained(path)
-    cfg.pretrained_path = path
-    cfg.device = device
+    cfg = load_config(path, device)
     if cfg.type not in ("cot", "diffusion"):
         raise ValueError(f"{path}: policy type {cfg.type!r}; the sweep knows 'cot' and 'diffusion'")
     settings = parse_grid(grid or (COT_GRID if cfg.type == "cot" else DIFFUSION_GRID), cfg.type)
@@ -137,12 +158,7 @@ def sweep_checkpoint(
         "pusht", obs_type=obs_type, observation_height=96, observation_width=96, episode_length=episode_length
     )
 
-    policy = make_policy(cfg=cfg, env_cfg=env_cfg)
-    policy.eval()
-    pre, post = make_pre_post_processors(
-        policy_cfg=cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
-    )
-    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=cfg)
+    policy, pre, post, env_pre, env_post = load_for_eval(cfg, path, env_cfg, device)
     counter = _NfeCounter(policy)
     envs = make_env(env_cfg, n_envs=batch_size, use_async_envs=False)
     env = next(iter(next(iter(envs.values())).values()))

@@ -1,0 +1,107 @@
+"""Maze benchmark: does COT keep the demonstrations' routes apart at 1-2 network evaluations?
+
+Generates the noisy-planner demonstrations (``lerobot-cot-maze-demos``), trains ``cot`` and
+``independent`` (plain CFM) from ``configs/pointmaze_cot.json`` (the paper's maze settings: horizon 60,
+n_action_steps 50, 16 clusters; a CPU-sized U-Net) with ``lerobot-train`` through
+:mod:`lerobot_cot.fast_data` (the same trainer and batches, served from memory), then rolls every
+checkpoint out with ``lerobot-cot-maze-eval`` at euler NFE 1, 2 and 5 from one env seed, and writes the
+success / Trajectory Variance table, the paths' PNG and the run's JSON to ``--out`` (the paths
+themselves, ``maze_paths.npz``, stay in ``--work``).
+
+    python benchmarks/maze.py --steps 2000 --out benchmarks/results/maze
+    python benchmarks/maze.py --quick --out /tmp/maze_quick   # a test runs this
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from pusht_cpu import _logged_train_seconds, _run
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--policy.down_dims=[16,32]", "--policy.n_groups=4", "--policy.time_embed_dim=16", "--batch_size=8"]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="a few steps and rollouts, small network")
+    p.add_argument("--methods", default="cot,independent")
+    p.add_argument("--seed", type=int, default=1000, help="training seed")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--episodes", type=int, default=100, help="demonstrations")
+    p.add_argument("--rollouts", type=int, default=100, help="rollouts per (checkpoint, NFE)")
+    p.add_argument("--grid", default="euler:1,euler:2,euler:5")
+    p.add_argument("--eval-seed", type=int, default=0)
+    p.add_argument("--parallel", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "maze_bench")
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args()
+    extra: list[str] = []
+    eval_extra: list[str] = []
+    if a.quick:
+        a.steps, a.episodes, a.rollouts = 3, 6, 2
+        extra, eval_extra = SMALL, ["--episode-length=40"]
+    demos = a.work / "demos"
+    if not (demos / "meta" / "info.json").is_file():
+        if demos.exists():
+            shutil.rmtree(demos)  # an interrupted earlier run
+        _run([sys.executable, "-m", "lerobot_cot.maze_demos", str(demos), f"--episodes={a.episodes}", "--seed=0", "--plot"],
+             a.work / "logs" / "demos.log", 2)
+
+    def train(method: str) -> dict:
+        name = f"{method}_s{a.seed}"
+        out = a.work / "train" / name
+        ckpt = out / "checkpoints" / "last" / "pretrained_model"
+        log = a.work / "logs" / f"train_{name}.log"
+        if ckpt.is_dir():
+            seconds = _logged_train_seconds(log)
+        else:
+            if out.exists():
+                raise FileExistsError(f"{out} exists without a finished checkpoint; remove it to retrain")
+            cmd = [
+                sys.executable, "-m", "lerobot_cot.fast_data", f"--config_path={ROOT / 'configs' / 'pointmaze_cot.json'}",
+                f"--dataset.root={demos}", f"--output_dir={out}", f"--steps={a.steps}", f"--save_freq={a.steps}",
+                f"--log_freq={max(1, a.steps // 20)}", f"--policy.coupling={method}", f"--seed={a.seed}",
+                f"--job_name=pointmaze_{method}", *extra,
+            ]
+            seconds = _run(cmd, log, a.threads)
+        return {"name": name, "method": method, "checkpoint": str(ckpt), "train_s": seconds}
+
+    t0 = time.perf_counter()
+    methods = [m for m in a.methods.split(",") if m]
+    with ThreadPoolExecutor(max_workers=a.parallel) as pool:
+        jobs = list(pool.map(train, methods))
+    cmd = [
+        sys.executable, "-m", "lerobot_cot.maze_eval", *[j["checkpoint"] for j in jobs], f"--out={a.work / 'eval'}",
+        f"--labels={','.join(j['method'] for j in jobs)}", f"--grid={a.grid}", f"--rollouts={a.rollouts}",
+        f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}", *eval_extra,
+    ]
+    eval_s = _run(cmd, a.work / "logs" / "maze_eval.log", 2)
+    a.out.mkdir(parents=True, exist_ok=True)
+    shutil.copy(demos / "demos.png", a.out / "demos.png")
+    for f in ("maze_eval.json", "maze_eval.md", "maze_eval.png", "maze_first_chunk.png"):  # the npz stays in --work
+        shutil.copy(a.work / "eval" / f, a.out / f)
+    run = {
+        "command": " ".join(sys.argv),
+        "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
+        "steps": a.steps,
+        "demonstrations": a.episodes,
+        "jobs": jobs,
+        "eval_s": eval_s,
+        "total_s": time.perf_counter() - t0,
+    }
+    (a.out / "run.json").write_text(json.dumps(run, indent=2))
+    print((a.out / "maze_eval.md").read_text())
+    print(f"wrote {a.out}/maze_eval.{{json,md,png}}, maze_first_chunk.png, demos.png, run.json")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""LeRobot env config for the point-mass maze (``--env.type=pointmaze``).
+
+Importing :mod:`lerobot_cot` registers it, so ``lerobot-eval --env.type=pointmaze`` and ``lerobot-train
+--env.type=pointmaze`` work with no extra flag once the package is installed. Importing this module also
+registers the gymnasium ids (MuJoCo itself loads only when an env is built): LeRobot's async vector envs
+rebuild the env in fresh worker processes, which import this module to unpickle the env factory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from . import maze_env  # registers lerobot_cot/<layout> with gymnasium
+
+MAZE_LAYOUTS = tuple(maze_env.LAYOUTS)
+
+
+@EnvConfig.register_subclass("pointmaze")
+@dataclass
+class PointMazeEnvConfig(EnvConfig):
+    """Point mass in a maze with equally short routes from a fixed start to a fixed goal.
+
+    Observation ``observation.state`` = (x, y, vx, vy); action = 2-D force in [-1, 1]; success = within
+    0.45 m of the goal before ``episode_length`` steps (100 steps per second).
+    """
+
+    # Layout name (see lerobot_cot.maze_env.LAYOUTS).
+    task: str | None = "PointMazeTwoRoutes-v0"
+    # PointMaze's MuJoCo step is 10 ms.
+    fps: int = 100
+    # Steps before the episode is cut off; the demonstrations reach the goal in about 130-200.
+    episode_length: int = 400
+    # Half-width of the uniform noise on the start position, in metres (0 = the same start every time).
+    start_noise: float = 0.0
+    render_mode: str = "rgb_array"
+    # Pixels per maze cell in rendered frames (videos of lerobot-eval).
+    cell_pixels: int = 32
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(4,)),
+        }
+    )
+    features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
+
+    def __post_init__(self) -> None:
+        if self.task not in MAZE_LAYOUTS:
+            raise ValueError(f"env.task must be one of {list(MAZE_LAYOUTS)}, got {self.task!r}")
+        if self.episode_length < 1:
+            raise ValueError(f"env.episode_length must be >= 1, got {self.episode_length}")
+        if self.start_noise < 0:
+            raise ValueError(f"env.start_noise must be >= 0, got {self.start_noise}")
+        if self.cell_pixels < 4:
+            raise ValueError(f"env.cell_pixels must be >= 4, got {self.cell_pixels}")
+
+    @property
+    def package_name(self) -> str:
+        return "lerobot_cot.maze_env"
+
+    @property
+    def gym_id(self) -> str:
+        return f"{maze_env.NAMESPACE}/{self.task}"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "render_mode": self.render_mode,
+            "start_noise": self.start_noise,
+            "cell_pixels": self.cell_pixels,
+            "max_episode_steps": self.episode_length,
+        }

@@ -1,0 +1,303 @@
+"""Success rate and Trajectory Variance of maze checkpoints per (solver, NFE), with the rolled-out paths.
+
+For each checkpoint (a ``pretrained_model`` folder) and each ``solver:nfe`` setting, rolls the policy out
+``--rollouts`` times in ``--env.type=pointmaze``, every rollout from the same env seed (so the start is
+the same and only the policy's noise differs), with LeRobot's own ``rollout`` loop and processors. Keeps
+the successful rollouts and reports their Trajectory Variance (:mod:`lerobot_cot.trajectory_variance`)
+and the success rate. It also reports the first chunk alone (its ``n_action_steps`` run open loop from
+the start, before feedback can break a tie): the fraction of first chunks that move the ball more than
+``ROUTE_COMMIT_M`` off the start row onto one of the routes, and their TV; ``maze_first_chunk.png``
+draws them. Writes ``maze_eval.json`` (summary), ``maze_paths.npz`` (the paths),
+``maze_eval.md`` and ``maze_eval.png`` (one panel of paths per checkpoint and setting: successful
+rollouts blue, failed ones red).
+
+    lerobot-cot-maze-eval outputs/train/maze_cot/checkpoints/last/pretrained_model --out outputs/maze_eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DEFAULT_GRID = "euler:1,euler:2,euler:5"
+# A first chunk "picks a route" when it moves the ball this far off the start row (the corridors are
+# 1 m above and below it; a chunk that averages the routes pushes straight at the wall in between).
+ROUTE_COMMIT_M = 0.25
+
+
+def rollout_paths(
+    env: Any, policy: Any, processors: tuple[Any, ...], n_rollouts: int, seed: int
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Roll out ``n_rollouts`` episodes, all from env seed ``seed``; return (xy paths, success flags)."""
+    import torch
+    from lerobot.scripts.lerobot_eval import rollout
+
+    pre, post, env_pre, env_post = processors
+    paths: list[np.ndarray] = []
+    success: list[bool] = []
+    while len(paths) < n_rollouts:
+        with torch.no_grad():
+            out = rollout(
+                env,
+                policy,
+                env_pre,
+                env_post,
+                pre,
+                post,
+                seeds=[seed] * env.num_envs,
+                return_observations=True,
+            )
+        states = out["observation"]["observation.state"].numpy()  # (B, T + 1, 4)
+        done = out["done"].numpy()  # cumulative
+        ok = out["success"].numpy().any(axis=1)
+        for b in range(env.num_envs):
+            if len(paths) == n_rollouts:
+                break
+            last = int(np.argmax(done[b])) if done[b].any() else done.shape[1] - 1
+            # The state before each action up to the episode's end; the observation LeRobot's vector
+            # env returns with the final step is already the next episode's start (same-step reset).
+            paths.append(states[b, : last + 1, :2].astype(np.float64))
+            success.append(bool(ok[b]))
+    return paths, np.asarray(success, dtype=bool)
+
+
+def evaluate_checkpoint(
+    path: Path,
+    grid: str = DEFAULT_GRID,
+    n_rollouts: int = 50,
+    seed: int = 0,
+    batch_size: int = 50,
+    device: str = "cpu",
+    label: str | None = None,
+    env_overrides: dict | None = None,
+) -> dict:
+    """Success rate and TV of one checkpoint per setting of ``grid``; keeps the paths for the plot."""
+    from lerobot.envs.factory import make_env, make_env_config
+    from lerobot.envs.utils import close_envs
+    from lerobot.utils.random_utils import set_seed
+
+    from lerobot_cot.nfe_sweep import _NfeCounter, apply_setting, load_config, load_for_eval, parse_grid
+    from lerobot_cot.trajectory_variance import trajectory_variance
+
+    path = Path(path)
+    cfg = load_config(path, device)
+    if cfg.type != "cot":
+        raise ValueError(
+            f"{path}: policy type {cfg.type!r}; lerobot-cot-maze-eval evaluates 'cot' checkpoints"
+        )
+    settings = parse_grid(grid, "cot")
+    if n_rollouts < 1 or batch_size < 1:
+        raise ValueError("--rollouts and --batch-size must be >= 1")
+    env_cfg = make_env_config("pointmaze", **(env_overrides or {}))
+    policy, pre, post, env_pre, env_post = load_for_eval(cfg, path, env_cfg, device)
+    counter = _NfeCounter(policy)
+    envs = make_env(env_cfg, n_envs=min(batch_size, n_rollouts), use_async_envs=False)
+    env = next(iter(next(iter(envs.values())).values()))
+    rows = []
+    try:
+        for solver, nfe in settings:
+            apply_setting(policy, solver, nfe)
+            set_seed(seed)
+            counter.reset()
+            t0 = time.perf_counter()
+            paths, ok = rollout_paths(env, policy, (pre, post, env_pre, env_post), n_rollouts, seed)
+            kept = [p for p, s in zip(paths, ok, strict=True) if s]
+            tv = trajectory_variance(kept) if len(kept) >= 2 else float("nan")
+            # The first chunk runs open loop for n_action_steps from the one start: where the sampler's
+            # averaging shows before feedback can break the tie between the routes.
+            first = [p[: cfg.n_action_steps + 1] for p in paths]
+            routed = np.array([abs(f[-1, 1] - f[0, 1]) > ROUTE_COMMIT_M for f in first])
+            rows.append(
+                {
+                    "solver": solver,
+                    "nfe_setting": nfe,
+                    "nfe_per_chunk": counter.per_chunk(),
+                    "n_rollouts": n_rollouts,
+                    "success_rate": float(ok.mean()),
+                    "success_rate_sem": float(ok.std(ddof=1) / math.sqrt(len(ok)))
+                    if len(ok) > 1
+                    else float("nan"),
+                    "trajectory_variance": tv,
+                    "n_successful": len(kept),
+                    "first_chunk_routed": float(routed.mean()),
+                    "first_chunk_tv": trajectory_variance(first) if len(first) >= 2 else float("nan"),
+                    "seconds": time.perf_counter() - t0,
+                    "paths": paths,
+                    "successes": ok.tolist(),
+                }
+            )
+            r = rows[-1]
+            print(
+                f"[{label or path}] {solver}:{nfe or 'adaptive'} NFE/chunk {r['nfe_per_chunk']:.1f} "
+                f"success {r['success_rate']:.2f} TV {tv:.3f} ({len(kept)}/{n_rollouts} successful) "
+                f"first chunk: routed {r['first_chunk_routed']:.2f} TV {r['first_chunk_tv']:.3f} "
+                f"({r['seconds']:.0f} s)",
+                flush=True,
+            )
+    finally:
+        close_envs(envs)
+    return {
+        "label": label or path.parent.parent.parent.name or str(path),
+        "path": str(path),
+        "coupling": cfg.coupling,
+        "seed": seed,
+        "layout": env_cfg.task,
+        "n_action_steps": cfg.n_action_steps,
+        "results": rows,
+    }
+
+
+def plot_paths(
+    panels: dict[str, list[np.ndarray]],
+    out: Path,
+    layout: str = "PointMazeTwoRoutes-v0",
+    successes: dict[str, list[bool]] | None = None,
+    ncols: int | None = None,
+) -> None:
+    """One panel per entry: the maze from above with the given xy paths (failed ones red)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lerobot_cot.maze_env import LAYOUTS, free_cells
+
+    maze = LAYOUTS[layout]
+    rows, cols = len(maze), len(maze[0])
+    free = free_cells(maze)
+    start = next(
+        (c - cols / 2 + 0.5, rows / 2 - r - 0.5)
+        for r, row in enumerate(maze)
+        for c, v in enumerate(row)
+        if v == "r"
+    )
+    goal = next(
+        (c - cols / 2 + 0.5, rows / 2 - r - 0.5)
+        for r, row in enumerate(maze)
+        for c, v in enumerate(row)
+        if v == "g"
+    )
+    n = len(panels)
+    ncols = ncols or min(n, 3)
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 2.9 * nrows), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    for ax, (title, paths) in zip(axes.flat, panels.items(), strict=False):
+        ax.imshow(~free, cmap="Greys", vmin=0, vmax=1.4, extent=(-cols / 2, cols / 2, -rows / 2, rows / 2))
+        ok = (successes or {}).get(title, [True] * len(paths))
+        for p, s in zip(paths, ok, strict=True):
+            p = np.asarray(p)
+            ax.plot(p[:, 0], p[:, 1], "-", color="tab:blue" if s else "tab:red", lw=0.8, alpha=0.5)
+        ax.plot(*start, "o", color="black", ms=5)
+        ax.add_patch(plt.Circle(goal, 0.45, color="tab:green", alpha=0.35))
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
+def episodes_xy(dataset_root: Path) -> list[np.ndarray]:
+    """The (x, y) path of every episode of a maze LeRobotDataset folder, read from its parquet files."""
+    import pyarrow.parquet as pq
+
+    files = sorted(Path(dataset_root).glob("data/*/*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{dataset_root} holds no data/*/*.parquet; is it a LeRobotDataset folder?")
+    tables = [pq.read_table(f, columns=["episode_index", "observation.state"]) for f in files]
+    ep = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
+    xy = np.concatenate(
+        [np.stack(t.column("observation.state").to_numpy(zero_copy_only=False)) for t in tables]
+    )[:, :2]
+    return [xy[ep == e] for e in np.unique(ep)]
+
+
+def _setting_name(r: dict) -> str:
+    return f"{r['solver']} {r['nfe_setting']}" if r["nfe_setting"] is not None else r["solver"]
+
+
+def write_report(checkpoints: list[dict], out_dir: Path) -> None:
+    """``maze_eval.json`` (summary), ``maze_paths.npz`` (every rolled-out path, keyed
+    ``<checkpoint>/<setting>/<rollout>``), ``maze_eval.md`` (one row per setting) and ``maze_eval.png``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = [
+        {**ck, "results": [{k: v for k, v in r.items() if k != "paths"} for r in ck["results"]]}
+        for ck in checkpoints
+    ]
+    (out_dir / "maze_eval.json").write_text(json.dumps({"checkpoints": summary}, indent=1))
+    np.savez_compressed(
+        out_dir / "maze_paths.npz",
+        **{
+            f"{ck['label']}/{_setting_name(r)}/{i}": np.asarray(path, dtype=np.float32)
+            for ck in checkpoints
+            for r in ck["results"]
+            for i, path in enumerate(r["paths"])
+        },
+    )
+    lines = [
+        "| checkpoint | coupling | setting | NFE / chunk | rollouts | success rate | TV (successful) "
+        "| first chunk picks a route | first-chunk TV |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    panels: dict[str, list[np.ndarray]] = {}
+    first_panels: dict[str, list[np.ndarray]] = {}
+    flags: dict[str, list[bool]] = {}
+    for ck in checkpoints:
+        for r in ck["results"]:
+            lines.append(
+                f"| {ck['label']} | {ck['coupling']} | {_setting_name(r)} | {r['nfe_per_chunk']:.1f} | "
+                f"{r['n_rollouts']} | {r['success_rate']:.2f} ± {r['success_rate_sem']:.2f} | "
+                f"{r['trajectory_variance']:.3f} | {r['first_chunk_routed']:.2f} | {r['first_chunk_tv']:.3f} |"
+            )
+            title = f"{ck['label']}, {_setting_name(r)}: success {r['success_rate']:.2f}, TV {r['trajectory_variance']:.2f}"
+            panels[title] = [np.asarray(p) for p in r["paths"]]
+            flags[title] = r["successes"]
+            first_title = f"{ck['label']}, {_setting_name(r)}: picks a route {r['first_chunk_routed']:.2f}"
+            first_panels[first_title] = [np.asarray(p)[: ck["n_action_steps"] + 1] for p in r["paths"]]
+    (out_dir / "maze_eval.md").write_text("\n".join(lines) + "\n")
+    ncols = max(len(ck["results"]) for ck in checkpoints)
+    layout = checkpoints[0]["layout"]
+    plot_paths(panels, out_dir / "maze_eval.png", layout, flags, ncols=ncols)
+    plot_paths(first_panels, out_dir / "maze_first_chunk.png", layout, ncols=ncols)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(
+        prog="lerobot-cot-maze-eval",
+        description="Roll maze checkpoints out N times from one env seed per (solver, NFE); report success "
+        "rate and Trajectory Variance of the successful rollouts, and plot the paths.",
+    )
+    p.add_argument("checkpoints", nargs="+", type=Path, help="pretrained_model folders of cot checkpoints")
+    p.add_argument("--out", type=Path, required=True, help="folder for maze_eval.{json,md,png}")
+    p.add_argument("--labels", default=None, help="comma-separated names, one per checkpoint")
+    p.add_argument("--grid", default=DEFAULT_GRID, help=f"solver:nfe settings (default {DEFAULT_GRID!r})")
+    p.add_argument("--rollouts", type=int, default=50, help="rollouts per setting")
+    p.add_argument("--seed", type=int, default=0, help="the env seed of every rollout, and the torch seed")
+    p.add_argument("--batch-size", type=int, default=50, help="parallel envs")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--episode-length", type=int, default=None, help="env steps before a rollout is cut off")
+    a = p.parse_args(argv)
+    labels = a.labels.split(",") if a.labels else [None] * len(a.checkpoints)
+    if len(labels) != len(a.checkpoints):
+        p.error(f"--labels has {len(labels)} names for {len(a.checkpoints)} checkpoints")
+    overrides = {} if a.episode_length is None else {"episode_length": a.episode_length}
+    results = [
+        evaluate_checkpoint(ck, a.grid, a.rollouts, a.seed, a.batch_size, a.device, label, overrides)
+        for ck, label in zip(a.checkpoints, labels, strict=True)
+    ]
+    write_report(results, a.out)
+    print(f"wrote {a.out}/maze_eval.json, maze_eval.md, maze_eval.png")
+
+
+if __name__ == "__main__":
+    main()
