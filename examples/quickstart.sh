@@ -13,7 +13,13 @@ WORK=${WORK:-outputs/quickstart}
 EPISODES=${EPISODES:-50}
 
 if [ ! -x .venv/bin/lerobot-train ]; then
-  PY=$(command -v python3.12 || ls "$HOME"/.pyenv/versions/3.12*/bin/python3.12 | head -n 1)
+  PY=""
+  for cand in python3.12 "$HOME"/.pyenv/versions/3.12*/bin/python3.12 /usr/bin/python3.12 /usr/local/bin/python3.12; do
+    # a pyenv shim can exist and still fail, so run it
+    if "$cand" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then PY=$cand; break; fi
+  done
+  [ -n "$PY" ] || { echo "quickstart: needs python3.12 (LeRobot 0.6.1 requires it)" >&2; exit 1; }
+  echo "installing the project into .venv with $PY (torch and LeRobot: a few minutes)"
   "$PY" -m venv .venv
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e .
