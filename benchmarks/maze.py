@@ -80,15 +80,15 @@ def main() -> None:
     with ThreadPoolExecutor(max_workers=a.parallel) as pool:
         jobs = list(pool.map(train, methods))
     cmd = [
-        sys.executable, "-m", "lerobot_cot.maze_eval", *[j["checkpoint"] for j in jobs], f"--out={a.work / 'eval'}",
+        sys.executable, "-m", "lerobot_cot.maze_eval", *[j["checkpoint"] for j in jobs], f"--out={a.work / f'eval_s{a.seed}'}",
         f"--labels={','.join(j['method'] for j in jobs)}", f"--grid={a.grid}", f"--rollouts={a.rollouts}",
         f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}", *eval_extra,
     ]
-    eval_s = _run(cmd, a.work / "logs" / "maze_eval.log", 2)
+    eval_s = _run(cmd, a.work / "logs" / f"maze_eval_s{a.seed}.log", 2)
     a.out.mkdir(parents=True, exist_ok=True)
     shutil.copy(demos / "demos.png", a.out / "demos.png")
     for f in ("maze_eval.json", "maze_eval.md", "maze_eval.png", "maze_first_chunk.png"):  # the npz stays in --work
-        shutil.copy(a.work / "eval" / f, a.out / f)
+        shutil.copy(a.work / f"eval_s{a.seed}" / f, a.out / f)
     run = {
         "command": " ".join(sys.argv),
         "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",

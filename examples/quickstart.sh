@@ -21,8 +21,12 @@ if [ ! -x .venv/bin/lerobot-train ]; then
   [ -n "$PY" ] || { echo "quickstart: needs python3.12 (LeRobot 0.6.1 requires it)" >&2; exit 1; }
   echo "installing the project into .venv with $PY (torch and LeRobot: a few minutes)"
   "$PY" -m venv .venv
-  .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e .
+  mkdir -p outputs
+  if ! { .venv/bin/python -m pip install -q --upgrade pip && .venv/bin/python -m pip install -q -e .; } \
+    > outputs/quickstart_install.log 2>&1; then
+    tail -n 30 outputs/quickstart_install.log; echo "quickstart: install failed, see outputs/quickstart_install.log" >&2
+    exit 1
+  fi
 fi
 export PATH="$PWD/.venv/bin:$PATH" HF_HUB_OFFLINE=1 HF_LEROBOT_HOME="$PWD/$WORK/home" WANDB_MODE=disabled
 rm -rf "$WORK" && mkdir -p "$WORK"
@@ -56,13 +60,15 @@ from pathlib import Path
 work = Path(sys.argv[1])
 tv = {r["nfe_setting"]: r for r in json.loads((work / "maze_eval" / "maze_eval.json").read_text())["checkpoints"][0]["results"]}
 print("\nCOT on the two-route maze (euler):")
-print(" NFE | lerobot-eval success | TV of successful rollouts (from one start)")
+print(" NFE | lerobot-eval success | TV of successful rollouts from one start | first chunks that pick a route")
 for nfe in (1, 2):
     overall = json.loads((work / f"eval_euler_{nfe}" / "eval_info.json").read_text())["overall"]
     r = tv[nfe]
     print(f"  {nfe}  | {overall['pc_success']:5.1f} % ({overall['n_episodes']} episodes) | "
-          f"{r['trajectory_variance']:.1f} ({r['n_successful']}/{r['n_rollouts']} rollouts reached the goal)")
+          f"{r['trajectory_variance']:6.1f} ({r['n_successful']}/{r['n_rollouts']} reached the goal) | "
+          f"{r['first_chunk_routed']:.2f}")
 print(f"\npaths plot:        {work / 'maze_eval' / 'maze_eval.png'}")
+print(f"first chunks:      {work / 'maze_eval' / 'maze_first_chunk.png'}")
 print(f"demonstrations:    {work / 'demos' / 'demos.png'}")
 print(f"checkpoint:        {work / 'train' / 'checkpoints' / 'last' / 'pretrained_model'}")
 EOF

@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 
 from helpers import BIN, offline_env, run
-from lerobot_cot.maze_env import GOAL_RADIUS, LAYOUTS, grid_distances, noisy_shortest_path
+from lerobot_cot.maze_env import (
+    GOAL_RADIUS,
+    LAYOUTS,
+    cell_center_xy,
+    grid_distances,
+    noisy_shortest_path,
+    xy_to_pixel,
+)
 from lerobot_cot.trajectory_variance import dtw_barycenter, trajectory_variance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,6 +71,12 @@ def test_env_config_builds_the_env_lerobot_eval_uses():
         assert not info["is_success"].any() and reward.sum() == 0
         frame = env.call("render")[0]
         assert frame.shape == (5 * 32, 7 * 32, 3) and frame.dtype == np.uint8
+        # The drawing uses gymnasium-robotics' own cell layout, and the ball is drawn where it is.
+        maze_env = env.envs[0].unwrapped
+        for cell in np.ndindex(len(MAZE), len(MAZE[0])):
+            np.testing.assert_allclose(maze_env.cell_xy(cell), cell_center_xy(MAZE, cell))
+        col, row = xy_to_pixel(MAZE, obs["agent_pos"][0, :2], 32).astype(int)
+        assert tuple(frame[row, col]) == (40, 80, 220)
     finally:
         close_envs(envs)
     with pytest.raises(ValueError, match="env.task"):
@@ -77,7 +90,9 @@ def test_env_config_builds_the_env_lerobot_eval_uses():
 def demos(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("maze")
     env = offline_env(tmp)
-    out = run([str(BIN / "lerobot-cot-maze-demos"), str(tmp / "demos"), "--episodes=16", "--seed=3", "--plot"], env)
+    out = run(
+        [str(BIN / "lerobot-cot-maze-demos"), str(tmp / "demos"), "--episodes=16", "--seed=3", "--plot"], env
+    )
     return tmp, env, out
 
 
@@ -140,7 +155,9 @@ def _dtw_sq(a: np.ndarray, b: np.ndarray) -> float:
 def test_trajectory_variance_is_mean_squared_dtw_to_the_dba_barycentre():
     rng = np.random.default_rng(0)
     s = np.linspace(0, 1, 30)[:, None]
-    trajs = [np.c_[s, sign * np.sin(3 * s)] + 0.02 * rng.standard_normal((30, 2)) for sign in (1, -1, 1, -1, 1)]
+    trajs = [
+        np.c_[s, sign * np.sin(3 * s)] + 0.02 * rng.standard_normal((30, 2)) for sign in (1, -1, 1, -1, 1)
+    ]
     trajs.append(trajs[0][::2])  # a different length
     bary = dtw_barycenter(trajs)
     expected = np.mean([_dtw_sq(t, bary) for t in trajs])
@@ -151,7 +168,9 @@ def test_trajectory_variance_is_mean_squared_dtw_to_the_dba_barycentre():
     assert trajectory_variance([trajs[0]] * 3) == pytest.approx(0.0, abs=1e-12)
     assert trajectory_variance([trajs[0]]) == 0.0
     # Scale-covariant: DTW alignments do not change when every trajectory is scaled.
-    assert trajectory_variance([2 * t for t in trajs]) == pytest.approx(4 * trajectory_variance(trajs), rel=1e-4)
+    assert trajectory_variance([2 * t for t in trajs]) == pytest.approx(
+        4 * trajectory_variance(trajs), rel=1e-4
+    )
 
 
 def test_trajectory_variance_refuses_bad_input():
@@ -170,9 +189,17 @@ def test_train_then_lerobot_eval_and_maze_eval(demos):
     tmp, env, _ = demos
     out = run(
         [
-            str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'pointmaze_cot.json'}", f"--dataset.root={tmp / 'demos'}",
-            f"--output_dir={tmp / 'train'}", "--steps=3", "--save_freq=3", "--log_freq=1", "--batch_size=8",
-            "--policy.down_dims=[16,32]", "--policy.n_groups=4", "--policy.time_embed_dim=16",
+            str(BIN / "lerobot-train"),
+            f"--config_path={ROOT / 'configs' / 'pointmaze_cot.json'}",
+            f"--dataset.root={tmp / 'demos'}",
+            f"--output_dir={tmp / 'train'}",
+            "--steps=3",
+            "--save_freq=3",
+            "--log_freq=1",
+            "--batch_size=8",
+            "--policy.down_dims=[16,32]",
+            "--policy.n_groups=4",
+            "--policy.time_embed_dim=16",
             "--policy.num_clusters=4",
         ],
         env,
@@ -183,9 +210,15 @@ def test_train_then_lerobot_eval_and_maze_eval(demos):
     assert (cfg["horizon"], cfg["n_action_steps"], cfg["num_clusters"]) == (60, 50, 4)
     run(
         [
-            str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=pointmaze", "--env.episode_length=60",
-            "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={tmp / 'eval'}",
-            "--policy.solver=euler", "--policy.num_inference_steps=1",
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--env.type=pointmaze",
+            "--env.episode_length=60",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            f"--output_dir={tmp / 'eval'}",
+            "--policy.solver=euler",
+            "--policy.num_inference_steps=1",
         ],
         env,
     )
@@ -193,8 +226,14 @@ def test_train_then_lerobot_eval_and_maze_eval(demos):
     assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
     run(
         [
-            str(BIN / "lerobot-cot-maze-eval"), str(ckpt), f"--out={tmp / 'tv'}", "--labels=tiny",
-            "--grid=euler:1,euler:2", "--rollouts=3", "--batch-size=2", "--episode-length=60",
+            str(BIN / "lerobot-cot-maze-eval"),
+            str(ckpt),
+            f"--out={tmp / 'tv'}",
+            "--labels=tiny",
+            "--grid=euler:1,euler:2",
+            "--rollouts=3",
+            "--batch-size=2",
+            "--episode-length=60",
         ],
         env,
     )
@@ -212,3 +251,14 @@ def test_train_then_lerobot_eval_and_maze_eval(demos):
     assert (tmp / "tv" / "maze_eval.png").stat().st_size > 5000
     assert (tmp / "tv" / "maze_first_chunk.png").stat().st_size > 5000
     assert "| tiny | cot | euler 2 | 2.0 | 3 |" in (tmp / "tv" / "maze_eval.md").read_text()
+
+
+def test_maze_eval_refuses_a_policy_that_reads_other_observations(tmp_path):
+    from helpers import tiny_config
+    from lerobot_cot.maze_eval import evaluate_checkpoint
+
+    tiny_config(image_hw=None, env_state=True)._save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match=r"reads only observation.state of shape \(4,\)"):
+        evaluate_checkpoint(tmp_path)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        evaluate_checkpoint(tmp_path / "missing")

@@ -151,7 +151,7 @@ class PointMazeRoutesEnv(gym.Env):
 
     # --- geometry ---------------------------------------------------------------------------------
     def cell_xy(self, cell: tuple[int, int]) -> np.ndarray:
-        """World (x, y) of a grid cell's centre."""
+        """World (x, y) of a grid cell's centre (gymnasium-robotics' own mapping)."""
         return self._maze.maze.cell_rowcol_to_xy(np.asarray(cell)).astype(np.float64)
 
     @property
@@ -194,27 +194,32 @@ class PointMazeRoutesEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             return None
-        return draw_maze(self.maze_map, self.cell_pixels, agent_xy=self._pos, env=self)
+        return draw_maze(self.maze_map, self.cell_pixels, agent_xy=self._pos)
 
     def close(self) -> None:
         self._maze.close()
 
-    # --- world <-> image ----------------------------------------------------------------------------
-    def xy_to_pixel(self, xy: np.ndarray) -> np.ndarray:
-        """Pixel (column, row) of world points ``xy[..., 2]`` in :meth:`render`'s image."""
-        rows, cols = len(self.maze_map), len(self.maze_map[0])
-        xy = np.asarray(xy, dtype=np.float64)
-        # gymnasium-robotics: x = (col + 0.5) - cols / 2, y = rows / 2 - (row + 0.5), 1 m per cell
-        col = xy[..., 0] + cols / 2
-        row = rows / 2 - xy[..., 1]
-        return np.stack([col, row], axis=-1) * self.cell_pixels
+
+def find_cell(maze_map: list[list[int | str]], mark: str) -> tuple[int, int]:
+    """(row, col) of the one cell marked ``mark`` (``"r"`` start, ``"g"`` goal)."""
+    return _find(maze_map, mark)
+
+
+def cell_center_xy(maze_map: list[list[int | str]], cell: tuple[int, int]) -> np.ndarray:
+    """World (x, y) of a cell's centre, as gymnasium-robotics lays mazes out (1 m cells, centred)."""
+    rows, cols = len(maze_map), len(maze_map[0])
+    return np.array([cell[1] + 0.5 - cols / 2, rows / 2 - cell[0] - 0.5])
+
+
+def xy_to_pixel(maze_map: list[list[int | str]], xy: np.ndarray, cell_pixels: int) -> np.ndarray:
+    """Pixel (column, row) of world points ``xy[..., 2]`` in :func:`draw_maze`'s image."""
+    rows, cols = len(maze_map), len(maze_map[0])
+    xy = np.asarray(xy, dtype=np.float64)
+    return np.stack([xy[..., 0] + cols / 2, rows / 2 - xy[..., 1]], axis=-1) * cell_pixels
 
 
 def draw_maze(
-    maze_map: list[list[int | str]],
-    cell_pixels: int,
-    agent_xy: np.ndarray | None = None,
-    env: PointMazeRoutesEnv | None = None,
+    maze_map: list[list[int | str]], cell_pixels: int, agent_xy: np.ndarray | None = None
 ) -> np.ndarray:
     """Top-down RGB image of the maze: walls dark, goal green, agent (if given) blue."""
     free = free_cells(maze_map)
@@ -222,14 +227,13 @@ def draw_maze(
     img = img.repeat(cell_pixels, 0).repeat(cell_pixels, 1).repeat(3, 2)
     yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]] + 0.5
 
-    def disc(center_px: np.ndarray, radius_px: float, color: tuple[int, int, int]) -> None:
-        mask = (xx - center_px[0]) ** 2 + (yy - center_px[1]) ** 2 <= radius_px**2
-        img[mask] = color
+    def disc(xy: np.ndarray, radius_m: float, color: tuple[int, int, int]) -> None:
+        c = xy_to_pixel(maze_map, xy, cell_pixels)
+        img[(xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= (radius_m * cell_pixels) ** 2] = color
 
-    if env is not None:
-        disc(env.xy_to_pixel(env.goal_xy), GOAL_RADIUS * cell_pixels, (120, 200, 120))
-        if agent_xy is not None:
-            disc(env.xy_to_pixel(agent_xy), 0.1 * cell_pixels, (40, 80, 220))
+    disc(cell_center_xy(maze_map, find_cell(maze_map, "g")), GOAL_RADIUS, (120, 200, 120))
+    if agent_xy is not None:
+        disc(agent_xy, 0.1, (40, 80, 220))
     return img
 
 

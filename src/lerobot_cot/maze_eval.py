@@ -91,6 +91,12 @@ def evaluate_checkpoint(
         raise ValueError(
             f"{path}: policy type {cfg.type!r}; lerobot-cot-maze-eval evaluates 'cot' checkpoints"
         )
+    inputs = {k: tuple(f.shape) for k, f in cfg.input_features.items()}
+    if inputs != {"observation.state": (4,)}:
+        raise ValueError(
+            f"{path} reads {inputs}; a pointmaze policy reads only observation.state of shape (4,) "
+            "(x, y, vx, vy), as trained on lerobot-cot-maze-demos data"
+        )
     settings = parse_grid(grid, "cot")
     if n_rollouts < 1 or batch_size < 1:
         raise ValueError("--rollouts and --batch-size must be >= 1")
@@ -166,23 +172,12 @@ def plot_paths(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lerobot_cot.maze_env import LAYOUTS, free_cells
+    from lerobot_cot.maze_env import LAYOUTS, cell_center_xy, find_cell, free_cells
 
     maze = LAYOUTS[layout]
     rows, cols = len(maze), len(maze[0])
     free = free_cells(maze)
-    start = next(
-        (c - cols / 2 + 0.5, rows / 2 - r - 0.5)
-        for r, row in enumerate(maze)
-        for c, v in enumerate(row)
-        if v == "r"
-    )
-    goal = next(
-        (c - cols / 2 + 0.5, rows / 2 - r - 0.5)
-        for r, row in enumerate(maze)
-        for c, v in enumerate(row)
-        if v == "g"
-    )
+    start, goal = (cell_center_xy(maze, find_cell(maze, m)) for m in ("r", "g"))
     n = len(panels)
     ncols = ncols or min(n, 3)
     nrows = math.ceil(n / ncols)
