@@ -6,10 +6,12 @@ n_action_steps 50, 16 clusters; a CPU-sized U-Net) with ``lerobot-train`` throug
 :mod:`lerobot_cot.fast_data` (the same trainer and batches, served from memory), then rolls every
 checkpoint out with ``lerobot-cot-maze-eval`` at euler NFE 1, 2 and 5 from one env seed, and writes the
 success / Trajectory Variance table, the paths' PNG and the run's JSON to ``--out`` (the paths
-themselves, ``maze_paths.npz``, stay in ``--work``).
+themselves, ``maze_paths.npz``, stay in ``--work``). Demonstrations and finished trainings already in
+``--work`` are reused (and refused if made with other ``--episodes`` / ``--steps``).
 
     python benchmarks/maze.py --steps 2000 --out benchmarks/results/maze
-    python benchmarks/maze.py --quick --out /tmp/maze_quick   # a test runs this
+    python benchmarks/maze.py --methods cot --num-clusters 1 --out ...   # a num_clusters ablation
+    python benchmarks/maze.py --quick --work /tmp/mq/work --out /tmp/mq/out   # a test runs this
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ def main() -> None:
     p.add_argument("--rollouts", type=int, default=100, help="rollouts per (checkpoint, NFE)")
     p.add_argument("--grid", default="euler:1,euler:2,euler:5")
     p.add_argument("--eval-seed", type=int, default=0)
+    p.add_argument("--num-clusters", type=int, default=None, help="override the config's 16 (an ablation)")
     p.add_argument("--parallel", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "maze_bench")
@@ -49,20 +52,29 @@ def main() -> None:
     if a.quick:
         a.steps, a.episodes, a.rollouts = 3, 6, 2
         extra, eval_extra = SMALL, ["--episode-length=40"]
+    tag = f"s{a.seed}" + (f"_K{a.num_clusters}" if a.num_clusters is not None else "")
+    if a.num_clusters is not None:
+        extra = [*extra, f"--policy.num_clusters={a.num_clusters}"]
     demos = a.work / "demos"
-    if not (demos / "meta" / "info.json").is_file():
+    info = demos / "meta" / "info.json"
+    if info.is_file() and json.loads(info.read_text())["total_episodes"] != a.episodes:
+        raise SystemExit(f"{demos} holds other demonstrations than --episodes {a.episodes}; use another --work")
+    if not info.is_file():
         if demos.exists():
             shutil.rmtree(demos)  # an interrupted earlier run
         _run([sys.executable, "-m", "lerobot_cot.maze_demos", str(demos), f"--episodes={a.episodes}", "--seed=0", "--plot"],
              a.work / "logs" / "demos.log", 2)
 
     def train(method: str) -> dict:
-        name = f"{method}_s{a.seed}"
+        name = f"{method}_{tag}"
         out = a.work / "train" / name
         ckpt = out / "checkpoints" / "last" / "pretrained_model"
         log = a.work / "logs" / f"train_{name}.log"
         if ckpt.is_dir():
-            seconds = _logged_train_seconds(log)
+            trained = json.loads((ckpt.parent / "training_state" / "training_step.json").read_text())["step"]
+            if trained != a.steps:
+                raise SystemExit(f"{out} was trained for {trained} steps, not --steps {a.steps}; use another --work")
+            seconds = _logged_train_seconds(log)  # trained by an earlier run of this script
         else:
             if out.exists():
                 raise FileExistsError(f"{out} exists without a finished checkpoint; remove it to retrain")
@@ -80,15 +92,15 @@ def main() -> None:
     with ThreadPoolExecutor(max_workers=a.parallel) as pool:
         jobs = list(pool.map(train, methods))
     cmd = [
-        sys.executable, "-m", "lerobot_cot.maze_eval", *[j["checkpoint"] for j in jobs], f"--out={a.work / f'eval_s{a.seed}'}",
+        sys.executable, "-m", "lerobot_cot.maze_eval", *[j["checkpoint"] for j in jobs], f"--out={a.work / f'eval_{tag}'}",
         f"--labels={','.join(j['method'] for j in jobs)}", f"--grid={a.grid}", f"--rollouts={a.rollouts}",
         f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}", *eval_extra,
     ]
-    eval_s = _run(cmd, a.work / "logs" / f"maze_eval_s{a.seed}.log", 2)
+    eval_s = _run(cmd, a.work / "logs" / f"maze_eval_{tag}.log", 2)
     a.out.mkdir(parents=True, exist_ok=True)
     shutil.copy(demos / "demos.png", a.out / "demos.png")
     for f in ("maze_eval.json", "maze_eval.md", "maze_eval.png", "maze_first_chunk.png"):  # the npz stays in --work
-        shutil.copy(a.work / f"eval_s{a.seed}" / f, a.out / f)
+        shutil.copy(a.work / f"eval_{tag}" / f, a.out / f)
     run = {
         "command": " ".join(sys.argv),
         "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
@@ -96,7 +108,7 @@ def main() -> None:
         "demonstrations": a.episodes,
         "jobs": jobs,
         "eval_s": eval_s,
-        "total_s": time.perf_counter() - t0,
+        "wall_s_of_this_invocation": time.perf_counter() - t0,  # without reused trainings
     }
     (a.out / "run.json").write_text(json.dumps(run, indent=2))
     print((a.out / "maze_eval.md").read_text())

@@ -223,7 +223,8 @@ def test_train_then_lerobot_eval_and_maze_eval(demos):
         env,
     )
     overall = json.loads((tmp / "eval" / "eval_info.json").read_text())["overall"]
-    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+    assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0  # 60 steps cannot reach the goal
+    assert list((tmp / "eval").glob("videos/**/*.mp4"))  # lerobot-eval rendered the env's numpy frames
     run(
         [
             str(BIN / "lerobot-cot-maze-eval"),
@@ -247,7 +248,11 @@ def test_train_then_lerobot_eval_and_maze_eval(demos):
         np.testing.assert_allclose(first[0], [-2.0, 0.0], atol=1e-6)  # every rollout: same start
         assert len(first) == 60  # cut off at 60 steps
         assert not np.array_equal(first, second)  # only the policy's noise differs, and it does
-        assert 0.0 <= r["first_chunk_routed"] <= 1.0 and r["first_chunk_tv"] > 0.0
+        # The first-chunk figures are the first 50 actions (n_action_steps) of these very rollouts.
+        firsts = [paths[f"tiny/euler {r['nfe_setting']}/{i}"][:51] for i in range(3)]
+        routed = np.mean([abs(f[-1, 1] - f[0, 1]) > 0.25 for f in firsts])
+        assert r["first_chunk_routed"] == pytest.approx(routed)
+        assert r["first_chunk_tv"] == pytest.approx(trajectory_variance(firsts), rel=1e-4)
     assert (tmp / "tv" / "maze_eval.png").stat().st_size > 5000
     assert (tmp / "tv" / "maze_first_chunk.png").stat().st_size > 5000
     assert "| tiny | cot | euler 2 | 2.0 | 3 |" in (tmp / "tv" / "maze_eval.md").read_text()

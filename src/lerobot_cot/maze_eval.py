@@ -67,6 +67,12 @@ def rollout_paths(
     return paths, np.asarray(success, dtype=bool)
 
 
+def default_label(path: Path) -> str:
+    """``<run folder>/<checkpoint step>`` of a ``.../checkpoints/<step>/pretrained_model`` path."""
+    path = Path(path)
+    return f"{path.parent.parent.parent.name}/{path.parent.name}"
+
+
 def evaluate_checkpoint(
     path: Path,
     grid: str = DEFAULT_GRID,
@@ -149,7 +155,7 @@ def evaluate_checkpoint(
     finally:
         close_envs(envs)
     return {
-        "label": label or path.parent.parent.parent.name or str(path),
+        "label": label or default_label(path),
         "path": str(path),
         "coupling": cfg.coupling,
         "seed": seed,
@@ -273,7 +279,10 @@ def main(argv: list[str] | None = None) -> None:
         "rate and Trajectory Variance of the successful rollouts, and plot the paths.",
     )
     p.add_argument("checkpoints", nargs="+", type=Path, help="pretrained_model folders of cot checkpoints")
-    p.add_argument("--out", type=Path, required=True, help="folder for maze_eval.{json,md,png}")
+    p.add_argument(
+        "--out", type=Path, required=True,
+        help="folder for maze_eval.{json,md,png}, maze_first_chunk.png and maze_paths.npz",
+    )  # fmt: skip
     p.add_argument("--labels", default=None, help="comma-separated names, one per checkpoint")
     p.add_argument("--grid", default=DEFAULT_GRID, help=f"solver:nfe settings (default {DEFAULT_GRID!r})")
     p.add_argument("--rollouts", type=int, default=50, help="rollouts per setting")
@@ -286,12 +295,15 @@ def main(argv: list[str] | None = None) -> None:
     if len(labels) != len(a.checkpoints):
         p.error(f"--labels has {len(labels)} names for {len(a.checkpoints)} checkpoints")
     overrides = {} if a.episode_length is None else {"episode_length": a.episode_length}
+    labels = [label or default_label(ck) for ck, label in zip(a.checkpoints, labels, strict=True)]
+    if len(set(labels)) != len(labels):
+        p.error(f"checkpoints need distinct labels, got {labels}; name them with --labels")
     results = [
         evaluate_checkpoint(ck, a.grid, a.rollouts, a.seed, a.batch_size, a.device, label, overrides)
         for ck, label in zip(a.checkpoints, labels, strict=True)
     ]
     write_report(results, a.out)
-    print(f"wrote {a.out}/maze_eval.json, maze_eval.md, maze_eval.png")
+    print(f"wrote {a.out}/maze_eval.json, maze_eval.md, maze_eval.png, maze_first_chunk.png, maze_paths.npz")
 
 
 if __name__ == "__main__":

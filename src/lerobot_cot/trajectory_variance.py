@@ -35,23 +35,22 @@ def _as_dataset(trajectories: Sequence[np.ndarray]) -> np.ndarray:
     return tslearn.utils.to_time_series_dataset(trajs)
 
 
-def dtw_barycenter(trajectories: Sequence[np.ndarray], max_iter: int = 30, seed: int = 0) -> np.ndarray:
-    """DBA barycentre (tslearn's ``dtw_barycenter_averaging``), as a (T, D) array."""
+def dtw_barycenter(trajectories: Sequence[np.ndarray], max_iter: int = 30) -> np.ndarray:
+    """DBA barycentre (tslearn's ``dtw_barycenter_averaging``, started from the pointwise mean, so
+    deterministic), as a (T, D) array with T the longest trajectory's length."""
     data = _as_dataset(trajectories)
-    # DBA starts from a medoid-like guess drawn with numpy's global RNG; fix it so TV is reproducible.
-    state = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        return np.asarray(tslearn.barycenters.dtw_barycenter_averaging(data, max_iter=max_iter, tol=1e-6))
-    finally:
-        np.random.set_state(state)
+    return np.asarray(tslearn.barycenters.dtw_barycenter_averaging(data, max_iter=max_iter, tol=1e-6))
 
 
-def trajectory_variance(trajectories: Sequence[np.ndarray], max_iter: int = 30, seed: int = 0) -> float:
-    """Mean over trajectories of DTW(trajectory, DBA barycentre)²; 0 for a single trajectory."""
+def trajectory_variance(trajectories: Sequence[np.ndarray], max_iter: int = 30) -> float:
+    """Mean over trajectories of DTW(trajectory, DBA barycentre)²; 0 for a single trajectory.
+
+    DTW² sums squared distances over the aligned steps, so TV is in units² × steps: it grows with the
+    trajectories' length (and sampling rate). Compare TVs of trajectories sampled alike only.
+    """
     trajs = [np.asarray(t, dtype=np.float64) for t in trajectories]
     _as_dataset(trajs)  # validates
     if len(trajs) == 1:
         return 0.0
-    bary = dtw_barycenter(trajs, max_iter=max_iter, seed=seed)
+    bary = dtw_barycenter(trajs, max_iter=max_iter)
     return float(np.mean([tslearn.metrics.dtw(t, bary) ** 2 for t in trajs]))
