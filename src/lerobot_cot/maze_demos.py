@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_cot.maze_env import FPS, LAYOUTS, TASK, PointMazeRoutesEnv, noisy_shortest_path
+
 
 @dataclass
 class ExpertParams:
@@ -43,8 +45,6 @@ class ExpertParams:
 
 def run_expert_episode(env: Any, rng: np.random.Generator, params: ExpertParams, max_steps: int) -> dict:
     """One episode of the noisy planner; returns states, actions, rewards, the grid path and success."""
-    from lerobot_cot.maze_env import noisy_shortest_path
-
     u = env.unwrapped
     path = noisy_shortest_path(u.maze_map, u.start_cell, u.goal_cell, rng, params.value_noise)
     waypoints = [
@@ -105,8 +105,6 @@ def generate(
     from lerobot.datasets import LeRobotDataset
     from tqdm import tqdm
 
-    from lerobot_cot.maze_env import FPS, TASK, PointMazeRoutesEnv
-
     if num_episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {num_episodes}")
     out_dir = Path(out_dir)
@@ -159,8 +157,6 @@ def generate(
 
 
 def main(argv: list[str] | None = None) -> None:
-    from lerobot_cot.maze_env import LAYOUTS
-
     p = argparse.ArgumentParser(
         prog="lerobot-cot-maze-demos",
         description="Write noisy-planner demonstrations of the point-mass maze as a LeRobotDataset "

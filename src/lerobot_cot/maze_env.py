@@ -41,7 +41,8 @@ FPS = 100  # PointMaze's MuJoCo step is 10 ms (frame_skip 1)
 GOAL_RADIUS = 0.45  # PointMaze's success distance
 
 
-def _find(maze_map: list[list[int | str]], mark: str) -> tuple[int, int]:
+def find_cell(maze_map: list[list[int | str]], mark: str) -> tuple[int, int]:
+    """(row, col) of the one cell marked ``mark`` (``"r"`` start, ``"g"`` goal)."""
     cells = [(r, c) for r, row in enumerate(maze_map) for c, v in enumerate(row) if v == mark]
     if len(cells) != 1:
         raise ValueError(f"a maze layout needs exactly one {mark!r} cell, found {len(cells)}")
@@ -124,8 +125,8 @@ class PointMazeRoutesEnv(gym.Env):
             raise ValueError(f"start_noise must be >= 0, got {start_noise}")
         self.layout = layout
         self.maze_map = LAYOUTS[layout]
-        self.start_cell = _find(self.maze_map, "r")
-        self.goal_cell = _find(self.maze_map, "g")
+        self.start_cell = find_cell(self.maze_map, "r")
+        self.goal_cell = find_cell(self.maze_map, "g")
         self.render_mode = render_mode
         self.cell_pixels = cell_pixels
         # continuing_task=False ends the episode at the goal; reset_target=False keeps the goal put.
@@ -198,11 +199,6 @@ class PointMazeRoutesEnv(gym.Env):
 
     def close(self) -> None:
         self._maze.close()
-
-
-def find_cell(maze_map: list[list[int | str]], mark: str) -> tuple[int, int]:
-    """(row, col) of the one cell marked ``mark`` (``"r"`` start, ``"g"`` goal)."""
-    return _find(maze_map, mark)
 
 
 def cell_center_xy(maze_map: list[list[int | str]], cell: tuple[int, int]) -> np.ndarray:

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_cot.nfe_sweep import _setting_name
+
 DEFAULT_GRID = "euler:1,euler:2,euler:5"
 # A first chunk "picks a route" when it moves the ball this far off the start row (the corridors are
 # 1 m above and below it; a chunk that averages the routes pushes straight at the wall in between).
@@ -88,7 +90,7 @@ def evaluate_checkpoint(
     from lerobot.envs.utils import close_envs
     from lerobot.utils.random_utils import set_seed
 
-    from lerobot_cot.nfe_sweep import _NfeCounter, apply_setting, load_config, load_for_eval, parse_grid
+    from lerobot_cot.nfe_sweep import _NfeCounter, _sem, apply_setting, load_config, load_for_eval, parse_grid
     from lerobot_cot.trajectory_variance import trajectory_variance
 
     path = Path(path)
@@ -132,9 +134,7 @@ def evaluate_checkpoint(
                     "nfe_per_chunk": counter.per_chunk(),
                     "n_rollouts": n_rollouts,
                     "success_rate": float(ok.mean()),
-                    "success_rate_sem": float(ok.std(ddof=1) / math.sqrt(len(ok)))
-                    if len(ok) > 1
-                    else float("nan"),
+                    "success_rate_sem": _sem(ok.astype(np.float64)),
                     "trajectory_variance": tv,
                     "n_successful": len(kept),
                     "first_chunk_routed": float(routed.mean()),
@@ -220,10 +220,6 @@ def episodes_xy(dataset_root: Path) -> list[np.ndarray]:
         [np.stack(t.column("observation.state").to_numpy(zero_copy_only=False)) for t in tables]
     )[:, :2]
     return [xy[ep == e] for e in np.unique(ep)]
-
-
-def _setting_name(r: dict) -> str:
-    return f"{r['solver']} {r['nfe_setting']}" if r["nfe_setting"] is not None else r["solver"]
 
 
 def write_report(checkpoints: list[dict], out_dir: Path) -> None:

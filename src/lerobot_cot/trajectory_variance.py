@@ -38,7 +38,10 @@ def _as_dataset(trajectories: Sequence[np.ndarray]) -> np.ndarray:
 def dtw_barycenter(trajectories: Sequence[np.ndarray], max_iter: int = 30) -> np.ndarray:
     """DBA barycentre (tslearn's ``dtw_barycenter_averaging``, started from the pointwise mean, so
     deterministic), as a (T, D) array with T the longest trajectory's length."""
-    data = _as_dataset(trajectories)
+    return _dba(_as_dataset(trajectories), max_iter)
+
+
+def _dba(data: np.ndarray, max_iter: int) -> np.ndarray:
     return np.asarray(tslearn.barycenters.dtw_barycenter_averaging(data, max_iter=max_iter, tol=1e-6))
 
 
@@ -49,8 +52,8 @@ def trajectory_variance(trajectories: Sequence[np.ndarray], max_iter: int = 30) 
     trajectories' length (and sampling rate). Compare TVs of trajectories sampled alike only.
     """
     trajs = [np.asarray(t, dtype=np.float64) for t in trajectories]
-    _as_dataset(trajs)  # validates
+    data = _as_dataset(trajs)  # validates
     if len(trajs) == 1:
         return 0.0
-    bary = dtw_barycenter(trajs, max_iter=max_iter)
+    bary = _dba(data, max_iter)
     return float(np.mean([tslearn.metrics.dtw(t, bary) ** 2 for t in trajs]))
