@@ -124,6 +124,9 @@ BAD_VALUES = [
     ("gamma", "large"),
     ("gamma", "-2"),
     ("gamma_ratio", 0.0),
+    ("gamma_rule", "torchcfm"),
+    ("coupler_block_scaling", "global"),
+    ("coupling_pool", 0),
     ("num_clusters", -1),
     ("pca_components", 0),
     ("n_obs_steps", 0),
@@ -153,4 +156,6 @@ BAD_VALUES = [
     ("optimizer_eps", 0.0),
     ("optimizer_weight_decay", -1e-6),
     ("optimizer_grad_clip_norm", float("inf")),
+    ("adaflow_eta", 0.0),
+    ("adaflow_hidden_dim", 0),
 ]

@@ -174,3 +174,33 @@ def test_constant_block_does_not_blow_up():
     c, _ = fitted(images, states)
     conds, _ = c(images, states)
     assert torch.isfinite(conds).all() and c.block_scale[2] == 1.0
+
+
+def test_no_block_scaling_is_the_plain_concatenation():
+    """block_scaling="none" (the paper's): PCA projections and states joined as they are; k-means on those."""
+    images, states = low_rank_data()
+    c = ConditionCoupler(images.shape[1], [4, 6], 8, 5, block_scaling="none")
+    report = fit_coupler(c, source(images, states), images.shape[0], progress=False)
+    assert report.block_scaling == "none" and torch.equal(c.block_scale, torch.ones(3))
+    plain = torch.cat([(images - c.pca_mean) @ c.pca_basis.T, *states], dim=1)
+    assert torch.equal(c.features(images, states), plain)
+    conds, idx = c(images, states)
+    assert torch.equal(conds, c.centroids[idx])
+    # the same PCA as per-block scaling, which only rescales the blocks (and so moves the centroids)
+    scaled, _ = fitted(images, states)
+    assert torch.equal(scaled.pca_basis, c.pca_basis) and not torch.equal(scaled.centroids, c.centroids)
+    scales = torch.repeat_interleave(scaled.block_scale, torch.tensor([8, 4, 6]))
+    assert torch.equal(scaled.features(images, states), plain * scales)
+
+
+def test_per_block_scaling_is_the_default_and_unchanged():
+    images, states = low_rank_data(n=120, d=40)
+    default, _ = fitted(images, states)
+    explicit = ConditionCoupler(40, [4, 6], 8, 5, block_scaling="per_block")
+    fit_coupler(explicit, source(images, states), 120, progress=False)
+    assert default.block_scaling == "per_block"
+    for (k, v), v2 in zip(default.state_dict().items(), explicit.state_dict().values(), strict=True):
+        assert torch.equal(v, v2), k
+    assert not torch.allclose(default.block_scale, torch.ones(3))
+    with pytest.raises(ValueError, match="block_scaling must be one of"):
+        ConditionCoupler(40, [4, 6], 8, 5, block_scaling="global")

@@ -1,13 +1,21 @@
 """The couplings against brute force, and their invariants."""
 
 import itertools
+import math
 
 import numpy as np
 import ot
 import pytest
 import torch
 
-from lerobot_cot.core.coupling import auto_gamma, cot_plan, couple, pairwise_sq_dists, solve_assignment
+from lerobot_cot.core.coupling import (
+    auto_gamma,
+    cot_plan,
+    couple,
+    official_gamma,
+    pairwise_sq_dists,
+    solve_assignment,
+)
 
 
 def brute_force(cost: np.ndarray) -> tuple[float, tuple[int, ...]]:
@@ -186,3 +194,88 @@ def test_cot_plan_lexicographic_and_direct_agree_near_threshold():
         total = float((a + gamma**2 * c)[torch.arange(n), perm].sum())
         best, _ = brute_force((a + gamma**2 * c).numpy())
         assert total == pytest.approx(best, rel=1e-10)
+
+
+# A hand-made batch (N = 5) on which the two gamma rules give different gammas AND different plans,
+# both unlike OT's. couple() draws c0 = c1[randperm(5)] with the generator: seed 0 gives [4, 0, 1, 3, 2].
+HAND_X0 = [[0.0, 3.0], [-2.0, -2.0], [-3.0, 1.0], [-3.0, -2.0], [1.0, 0.0]]
+HAND_X1 = [[-2.0, 0.0], [3.0, 3.0], [-3.0, 2.0], [0.0, 0.0], [-1.0, 2.0]]
+HAND_C1 = [[0.0], [1.0], [2.0], [1.0], [1.0]]
+HAND_SHUFFLE = [4, 0, 1, 3, 2]
+
+
+def _hand_couple(rule: str, **kw):
+    x0, x1, c1 = torch.tensor(HAND_X0), torch.tensor(HAND_X1), torch.tensor(HAND_C1)
+    gen = torch.Generator().manual_seed(0)
+    return couple(x0, x1, "cot", c1=c1, gamma_ratio=0.5, generator=gen, gamma_rule=rule, **kw)
+
+
+def _hand_costs() -> tuple[np.ndarray, np.ndarray]:
+    """Squared action and condition distances of every (noise i, data j) pair, by explicit loops."""
+    assert torch.randperm(5, generator=torch.Generator().manual_seed(0)).tolist() == HAND_SHUFFLE
+    c0 = [HAND_C1[k] for k in HAND_SHUFFLE]
+    a = np.array([[math.dist(HAND_X0[i], HAND_X1[j]) ** 2 for j in range(5)] for i in range(5)])
+    c = np.array([[math.dist(c0[i], HAND_C1[j]) ** 2 for j in range(5)] for i in range(5)])
+    return a, c
+
+
+def test_official_gamma_rule_matches_a_hand_computed_batch():
+    a, c = _hand_costs()
+    # eps = ratio * mean_ij ||x0_i - x1_j|| / mean_ij ||c0_i - c1_j||, unsquared distances, all 25 pairs
+    eps = 0.5 * (sum(math.sqrt(v) for v in a.ravel()) / 25) / (sum(math.sqrt(v) for v in c.ravel()) / 25)
+    assert eps == pytest.approx(2.671718201415945, rel=1e-12)
+    res = _hand_couple("official")
+    assert res.gamma == pytest.approx(eps, rel=1e-12)
+    # the plan: brute force over all 120 permutations of the cost a + eps^2 c (row i -> column p[i])
+    best_cost, best = brute_force(a + eps**2 * c)
+    assert best == (4, 0, 2, 3, 1)
+    assert tuple(res.perm.tolist()) == best
+    assert res.cost_after * 5 == pytest.approx(best_cost, rel=1e-12)
+    # res.x0[j] is the noise paired with data j
+    for i, j in enumerate(best):
+        assert res.x0[j].tolist() == HAND_X0[i]
+
+
+def test_paper_gamma_rule_is_unchanged_on_the_hand_batch():
+    a, c = _hand_costs()
+    g = math.sqrt(0.5 * a.mean() / c.mean())  # gamma^2 mean(C) = ratio * mean(A)
+    res = _hand_couple("paper")
+    assert res.gamma == pytest.approx(g, rel=1e-12)
+    assert res.gamma != pytest.approx(_hand_couple("official").gamma)
+    _, best = brute_force(a + g**2 * c)
+    assert tuple(res.perm.tolist()) == best == (1, 0, 4, 3, 2)
+    assert best != brute_force(a)[1]  # ... and neither plan is OT's
+    # the default rule is the paper's, bit for bit
+    default = couple(torch.tensor(HAND_X0), torch.tensor(HAND_X1), "cot", c1=torch.tensor(HAND_C1),
+                     gamma_ratio=0.5, generator=torch.Generator().manual_seed(0))  # fmt: skip
+    assert default.gamma == res.gamma
+    assert torch.equal(default.x0, res.x0) and torch.equal(default.perm, res.perm)
+
+
+@pytest.mark.parametrize("rule", ["paper", "official"])
+@pytest.mark.parametrize("ratio", [0.3, 10.0, 1e12])
+def test_both_gamma_rules_share_the_plan_code(rule, ratio):
+    """A rule only picks gamma: passing that gamma as a float gives the same pairing, also on the
+    lexicographic path that a huge ratio takes (pairs then share their condition)."""
+    g = torch.Generator().manual_seed(8)
+    n = 24
+    x0, x1 = torch.randn(n, 6, generator=g), torch.randn(n, 6, generator=g)
+    c1 = clustered(n, 3, 2, 9)
+
+    def gen():
+        return torch.Generator().manual_seed(1)  # the same noise conditions c0 for both
+
+    auto = couple(x0, x1, "cot", c1=c1, gamma_ratio=ratio, gamma_rule=rule, generator=gen())
+    fixed = couple(x0, x1, "cot", c1=c1, gamma=auto.gamma, gamma_rule=rule, generator=gen())
+    assert auto.gamma > 0 and torch.equal(auto.perm, fixed.perm) and torch.equal(auto.x0, fixed.x0)
+    if ratio == 1e12:
+        assert torch.equal(auto.c0, c1)
+
+
+def test_official_gamma_is_zero_for_identical_conditions_and_rule_is_checked():
+    x0, x1 = torch.randn(8, 3), torch.randn(8, 3)
+    assert couple(x0, x1, "cot", c1=torch.ones(8, 2), gamma_rule="official").gamma == 0.0
+    a = pairwise_sq_dists(x0, x1)
+    assert official_gamma(a, torch.zeros_like(a), ratio=10.0) == 0.0
+    with pytest.raises(ValueError, match="gamma_rule must be one of"):
+        couple(x0, x1, "cot", c1=torch.randn(8, 2), gamma_rule="torchcfm")

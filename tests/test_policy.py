@@ -397,3 +397,121 @@ def test_fitting_the_coupler_leaves_the_global_rng_alone(tiny_image_ds, tmp_path
     cached = CotPolicy(cfg(), dataset_meta=tiny_image_ds).state_dict()
     assert torch.equal(after_fit, torch.rand(3))
     assert fitted.keys() == cached.keys() and all(torch.equal(fitted[k], cached[k]) for k in fitted)
+
+
+def test_coupling_pool_one_is_the_per_batch_loss(tiny_state_ds, cache):
+    """coupling_pool=1 (the default) is the per-batch coupling, spelled out here step for step."""
+    from lerobot_cot.core.coupling import couple
+    from lerobot_cot.core.flow import flow_matching_loss, interpolate, sample_time
+
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, coupling_pool=1)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    assert policy._coupling_pool is None
+    batch = real_batch(tiny_state_ds, cfg)
+    torch.manual_seed(5)
+    loss, info = policy(batch)
+    torch.manual_seed(5)
+    b = policy._with_history(batch)
+    x1 = b["action"]
+    c1, _ = policy.coupler(*coupler_data.coupler_blocks(b, cfg))
+    pairing = couple(torch.randn_like(x1), x1, "cot", c1=c1, gamma="auto", gamma_ratio=cfg.gamma_ratio)
+    global_cond = policy.model.encode(b)
+    t = sample_time(x1.shape[0], x1.device)
+    v = policy.model.velocity(t, interpolate(pairing.x0, x1, t), global_cond)
+    assert torch.equal(loss, flow_matching_loss(v, pairing.x0, x1))
+    assert info["cost_after"] == pairing.cost_after and "pooled" not in info
+
+
+def test_coupling_pool_trains_every_pooled_pair_once_and_optimally(tiny_state_ds, cache, monkeypatch):
+    """P = 3 batches of 8 with coupling='ot': two warm-up steps on the incoming batch, then the first
+    pool's 24 pairs over three steps, each action and noise row once, optimal over the pool."""
+    from scipy.optimize import linear_sum_assignment
+
+    from lerobot_cot.core.coupling import pairwise_sq_dists
+    from lerobot_cot.policy import modeling_cot
+
+    p, b = 3, 8
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, coupling="ot", coupling_pool=p)
+    policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
+    trained, pools = [], []
+    loss_fn, pair = modeling_cot.flow_matching_loss, policy._pair
+
+    def recording_loss(v, x0, x1, **kw):
+        trained.append((x0.detach().clone(), x1.detach().clone()))
+        return loss_fn(v, x0, x1, **kw)
+
+    def recording_pair(batch):
+        x0, info = pair(batch)
+        pools.append((batch, x0, info))
+        return x0, info
+
+    monkeypatch.setattr(modeling_cot, "flow_matching_loss", recording_loss)
+    policy._pair = recording_pair
+    batches = training_batches(tiny_state_ds, cfg, batch_size=b)
+    incoming, infos = [], []
+    for step in range(2 * p):
+        incoming.append(next(batches))
+        if step == 2 * p - 1:
+            with pytest.warns(UserWarning, match="pooled pairs"):
+                loss, info = policy(incoming[-1], reduction="none")
+            assert loss.shape == (b,)
+        else:
+            loss, info = policy(incoming[-1])
+            assert loss.ndim == 0
+        assert torch.isfinite(loss).all()
+        infos.append(info)
+    loss.mean().backward()
+    assert all(q.grad is not None for q in policy.model.parameters() if q.requires_grad)
+    assert [i["pooled"] for i in infos] == [0.0] * (p - 1) + [1.0] * (p + 1)
+    # warm-up: the incoming batch itself, coupled alone
+    for step in range(p - 1):
+        assert torch.equal(trained[step][1], incoming[step]["action"])
+    # pooled: the coupling ran once on the first P batches joined (and once more at the last step)
+    pool_batch, pool_x0, pool_info = pools[p - 1]
+    assert len(pools) == p + 1 and pool_batch["action"].shape[0] == p * b
+    assert torch.equal(pool_batch["action"], torch.cat([x["action"] for x in incoming[:p]]))
+    x0 = torch.cat([t[0] for t in trained[p - 1 : 2 * p - 1]])
+    x1 = torch.cat([t[1] for t in trained[p - 1 : 2 * p - 1]])
+    assert all(t[1].shape[0] == b for t in trained[p - 1 :])
+
+    def row_multiset(x):
+        return sorted(map(tuple, x.flatten(1).tolist()))
+
+    assert row_multiset(x1) == row_multiset(pool_batch["action"])  # each pooled action once
+    assert row_multiset(x0) == row_multiset(pool_x0)  # each pooled noise row once
+    ours = float(pairwise_sq_dists(x0, x1).diagonal().sum())
+    cost = pairwise_sq_dists(pool_x0, pool_batch["action"]).numpy()
+    r, c = linear_sum_assignment(cost)
+    assert ours == pytest.approx(float(cost[r, c].sum()), rel=1e-9)
+    assert all(infos[s] == {**pool_info, "pooled": 1.0} for s in range(p - 1, 2 * p - 1))
+    # eval batches (lerobot-train's eval loss) are coupled alone and never enter the pool
+    collected = policy._coupling_pool.collected
+    policy.eval()
+    _, info = policy(incoming[0])
+    assert info["pooled"] == 0.0 and policy._coupling_pool.collected == collected
+
+
+def test_coupler_block_scaling_is_its_own_cache_entry_and_survives_save_load(
+    tiny_state_ds, cache, tmp_path, monkeypatch
+):
+    scaled = CotPolicy(config_for(tiny_state_ds, coupler_cache_dir=cache), dataset_meta=tiny_state_ds)
+    cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, coupler_block_scaling="none")
+    assert coupler_data.coupler_fingerprint(cfg, tiny_state_ds) != scaled.coupler.fingerprint_hex
+    plain = CotPolicy(cfg, dataset_meta=tiny_state_ds)  # fits: the per-block file is not reused
+    assert len(list((tmp_path / "coupler_cache").glob("*.safetensors"))) == 2
+    assert torch.equal(plain.coupler.block_scale, torch.ones(2))
+    assert not torch.equal(scaled.coupler.block_scale, torch.ones(2))
+    batch = plain._with_history(real_batch(tiny_state_ds, cfg))
+    _, states = coupler_data.coupler_blocks(batch, cfg)
+    assert torch.equal(plain.coupler.features(None, states), torch.cat(states, dim=1))
+    # the checkpoint keeps the setting (config.json) and the fitted tensors, and loads without a refit
+    plain.save_pretrained(tmp_path / "ckpt")
+    monkeypatch.setattr(coupler_data, "fit_coupler_on_dataset", lambda *a, **k: pytest.fail("refit"))
+    loaded = CotPolicy.from_pretrained(tmp_path / "ckpt", dataset_meta=tiny_state_ds)
+    assert loaded.config.coupler_block_scaling == "none" and loaded.coupler.block_scaling == "none"
+    for k, v in plain.coupler.state_dict().items():
+        assert torch.equal(v, loaded.coupler.state_dict()[k]), k
+    # ... and is refused for training with the other setting
+    other = config_for(tiny_state_ds, coupler_cache_dir=cache, coupler_block_scaling="per_block")
+    with pytest.raises(ValueError, match="other coupler settings"):
+        CotPolicy.from_pretrained(tmp_path / "ckpt", config=other, dataset_meta=tiny_state_ds)

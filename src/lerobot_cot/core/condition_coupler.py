@@ -8,6 +8,8 @@ Pure torch + scikit-learn; nothing here imports LeRobot.
   set* (sum of the kept PCA variances for the image block; sum of per-dimension variances for a state
   block). Every block then contributes 1 to the expected squared distance between two random samples'
   features divided by two, whatever its dimension or units, so neither swamps k-means.
+  ``block_scaling="none"`` (the paper's and its released code's choice) skips it: the PCA features and
+  the states are concatenated as they are.
 - ``Q``: k-means with ``num_clusters`` centroids on the scaled features; a sample's condition is its
   centroid. ``num_clusters = 0`` uses the scaled features themselves (COT without clustering).
 
@@ -34,6 +36,7 @@ from sklearn.cluster import KMeans
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from lerobot_cot.core.coupling import BLOCK_SCALINGS
 from lerobot_cot.core.io import atomic_write
 
 # Batches of (image block (b, image_dim) or None, [state block (b, d_i), ...]) in a fixed order.
@@ -55,13 +58,23 @@ class FitReport:
     num_clusters: int
     kmeans_inertia_per_sample: float
     pca_method: str
+    block_scaling: str = "per_block"
 
 
 class ConditionCoupler(nn.Module):
     """Maps observation blocks to COT conditions. Construct with shapes, then :func:`fit_coupler`."""
 
-    def __init__(self, image_dim: int, state_dims: Sequence[int], pca_components: int, num_clusters: int):
+    def __init__(
+        self,
+        image_dim: int,
+        state_dims: Sequence[int],
+        pca_components: int,
+        num_clusters: int,
+        block_scaling: str = "per_block",
+    ):
         super().__init__()
+        if block_scaling not in BLOCK_SCALINGS:
+            raise ValueError(f"block_scaling must be one of {BLOCK_SCALINGS}, got {block_scaling!r}.")
         if image_dim < 0 or any(d <= 0 for d in state_dims):
             raise ValueError(f"invalid block sizes image_dim={image_dim}, state_dims={list(state_dims)}.")
         if image_dim == 0 and not state_dims:
@@ -76,6 +89,9 @@ class ConditionCoupler(nn.Module):
         self.state_dims = list(state_dims)
         self.pca_components = pca_components if image_dim > 0 else 0
         self.num_clusters = num_clusters
+        # Not a buffer (old checkpoints load unchanged): with "none" block_scale stays all ones, and the
+        # setting is in the fingerprint, so a file fit with the other setting is refused, never reused.
+        self.block_scaling = block_scaling
         self.feature_dim = self.pca_components + sum(self.state_dims)
         k = self.pca_components
         self.register_buffer("pca_mean", torch.zeros(image_dim))
@@ -105,7 +121,8 @@ class ConditionCoupler(nn.Module):
             )
 
     def features(self, image: Tensor | None, states: Sequence[Tensor]) -> Tensor:
-        """Scaled ``E(o)`` (B, feature_dim) from the image block (B, image_dim) and state blocks."""
+        """Scaled ``E(o)`` (B, feature_dim) from the image block (B, image_dim) and state blocks
+        (unscaled with ``block_scaling="none"``)."""
         blocks = []
         if self.image_dim > 0:
             if image is None or image.shape[-1] != self.image_dim:
@@ -118,6 +135,8 @@ class ConditionCoupler(nn.Module):
             if s.shape[-1] != d:
                 raise ValueError(f"state block must be (B, {d}), got {tuple(s.shape)}.")
             blocks.append(s.float())
+        if self.block_scaling == "none":
+            return torch.cat(blocks, dim=-1)
         return torch.cat([b * self.block_scale[i] for i, b in enumerate(blocks)], dim=-1)
 
     def assign(self, feats: Tensor) -> Tensor:
@@ -287,7 +306,8 @@ def _fit(
     scales, off = [], 0
     for size in sizes:
         block_var = float(feats[:, off : off + size].double().var(0, unbiased=True).sum()) if n > 1 else 0.0
-        scales.append(1.0 / math.sqrt(block_var) if block_var > 1e-12 else 1.0)
+        per_block = coupler.block_scaling == "per_block" and block_var > 1e-12
+        scales.append(1.0 / math.sqrt(block_var) if per_block else 1.0)
         off += size
     coupler.block_scale.copy_(torch.tensor(scales))
     feats = (feats * torch.repeat_interleave(coupler.block_scale, torch.tensor(sizes, device=device))).cpu()
@@ -301,7 +321,7 @@ def _fit(
         coupler.centroids.copy_(torch.from_numpy(km.cluster_centers_).float())
         inertia = float(km.inertia_) / n
     coupler.fitted.fill_(True)
-    return FitReport(n, d, k, explained, coupler.num_clusters, inertia, method)
+    return FitReport(n, d, k, explained, coupler.num_clusters, inertia, method, coupler.block_scaling)
 
 
 # ------------------------------------------------------------------------------------------------

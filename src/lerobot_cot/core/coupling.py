@@ -13,6 +13,10 @@ Costs, for flattened action chunks ``x0`` (noise) and ``x1`` (data) and conditio
 - ``ot``:  ``||x0_i - x1_j||^2`` (minibatch OT, OT-CFM);
 - ``cot``: ``||x0_i - x1_j||^2 + gamma^2 ||c0_i - c1_j||^2`` (conditional OT, COT-CFM), where ``c0``
   is a random permutation of ``c1``.
+
+``gamma="auto"`` picks ``gamma`` per batch by one of two rules (:data:`GAMMA_RULES`): ``paper`` balances
+the squared terms (:func:`auto_gamma`), ``official`` the unsquared distances as the authors' released code
+does (:func:`official_gamma`). Both only choose the number; the plan is the same :func:`cot_plan`.
 """
 
 from __future__ import annotations
@@ -24,6 +28,10 @@ import torch
 from torch import Tensor
 
 COUPLINGS = ("independent", "ot", "cot")
+GAMMA_RULES = ("paper", "official")
+# The condition coupler's feature scaling (core/condition_coupler.py). Kept here, beside the other options,
+# because the config imports it and condition_coupler imports scikit-learn, which the plugin import avoids.
+BLOCK_SCALINGS = ("per_block", "none")
 
 
 def pairwise_sq_dists(a: Tensor, b: Tensor) -> Tensor:
@@ -52,6 +60,25 @@ def auto_gamma(action_cost: Tensor, condition_cost: Tensor, ratio: float) -> flo
     if mean_c <= 0.0 or not np.isfinite(mean_c):
         return 0.0
     return float(np.sqrt(ratio * mean_a / mean_c))
+
+
+def official_gamma(action_cost: Tensor, condition_cost: Tensor, ratio: float) -> float:
+    """The authors' code's ``eps``: ``ratio * mean_ij ||x0_i - x1_j|| / mean_ij ||c0_i - c1_j||``.
+
+    Means of the *unsquared* distances over all N x N pairs (the square roots of the squared-cost
+    matrices), and the cost is then ``||x0 - x1||^2 + eps^2 ||c0 - c1||^2``, so ``eps`` is our ``gamma``.
+    Unlike :func:`auto_gamma` this does not make the squared terms' ratio ``ratio``: ``gamma`` grows as
+    ``ratio``, not ``sqrt(ratio)``, so where distances concentrate it is ``sqrt(ratio)`` times the paper
+    rule's (3.2x at the default 10), and the two differ further as distances spread (Jensen).
+    0 when every condition of the batch is identical.
+    """
+    if ratio < 0:
+        raise ValueError(f"gamma_ratio must be >= 0, got {ratio}.")
+    mean_c = float(condition_cost.clamp_min(0).sqrt().mean())
+    mean_a = float(action_cost.clamp_min(0).sqrt().mean())
+    if mean_c <= 0.0 or not np.isfinite(mean_c):
+        return 0.0
+    return float(ratio * mean_a / mean_c)
 
 
 def solve_assignment(cost: Tensor) -> Tensor:
@@ -146,14 +173,18 @@ def couple(
     gamma: float | str = "auto",
     gamma_ratio: float = 10.0,
     generator: torch.Generator | None = None,
+    gamma_rule: str = "paper",
 ) -> CouplingResult:
     """Pair noise ``x0`` with data ``x1`` (both (N, ...)) according to ``coupling``.
 
     For ``cot``, ``c1`` (N, D) holds each data sample's condition; the noise conditions ``c0`` are a
-    random permutation of ``c1``. ``gamma`` is a float or ``"auto"`` (see :func:`auto_gamma`).
+    random permutation of ``c1``. ``gamma`` is a float or ``"auto"``, set by ``gamma_rule``
+    (``"paper"``: :func:`auto_gamma`, ``"official"``: :func:`official_gamma`; ignored for a float gamma).
     """
     if coupling not in COUPLINGS:
         raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}.")
+    if gamma_rule not in GAMMA_RULES:
+        raise ValueError(f"gamma_rule must be one of {GAMMA_RULES}, got {gamma_rule!r}.")
     if x0.shape != x1.shape:
         raise ValueError(f"x0 and x1 must have the same shape, got {tuple(x0.shape)} and {tuple(x1.shape)}.")
     n = x0.shape[0]
@@ -190,7 +221,8 @@ def couple(
     if isinstance(gamma, str):
         if gamma != "auto":
             raise ValueError(f"gamma must be 'auto' or a float >= 0, got {gamma!r}.")
-        g = auto_gamma(action_cost, condition_cost, gamma_ratio)
+        rule = auto_gamma if gamma_rule == "paper" else official_gamma
+        g = rule(action_cost, condition_cost, gamma_ratio)
     else:
         g = float(gamma)
         if not np.isfinite(g) or g < 0:

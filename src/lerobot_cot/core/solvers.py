@@ -21,7 +21,8 @@ VelocityFn = Callable[[Tensor, Tensor], Tensor]
 """``v(t, x)``: ``t`` is (B,) in [0, 1], ``x`` is (B, ...); returns a tensor shaped like ``x``."""
 
 FIXED_STEP_SOLVERS = {"euler": 1, "midpoint": 2, "rk4": 4}  # evaluations per step
-SOLVERS = (*FIXED_STEP_SOLVERS, "dopri5")
+# "adaflow" (core/adaflow.py) needs the policy's variance head, so ``integrate`` does not run it
+SOLVERS = (*FIXED_STEP_SOLVERS, "dopri5", "adaflow")
 
 
 def check_solver(solver: str, num_inference_steps: int) -> None:
@@ -34,7 +35,7 @@ def check_solver(solver: str, num_inference_steps: int) -> None:
         raise ValueError(f"num_inference_steps must be an integer, got {num_inference_steps!r}.")
     if num_inference_steps < 1:
         raise ValueError(f"num_inference_steps must be >= 1, got {num_inference_steps}.")
-    per_step = FIXED_STEP_SOLVERS[solver]
+    per_step = FIXED_STEP_SOLVERS.get(solver, 1)  # adaflow: the most Euler steps, one evaluation each
     if num_inference_steps % per_step:
         raise ValueError(
             f"num_inference_steps={num_inference_steps} is not a multiple of {per_step}, the network "
@@ -127,6 +128,11 @@ def integrate(
     Returns ``(x1, nfe)``; ``nfe`` equals ``num_inference_steps`` for the fixed-step solvers.
     """
     check_solver(solver, num_inference_steps)
+    if solver == "adaflow":
+        raise ValueError(
+            "solver='adaflow' needs a variance head: sample with lerobot_cot.core.adaflow.adaptive_euler "
+            "(the policy does so when it has one)."
+        )
     if solver == "dopri5":
         return _dopri5(velocity, x0, atol, rtol, max_nfe)
     per_step = FIXED_STEP_SOLVERS[solver]

@@ -4,9 +4,10 @@ For each checkpoint (a ``pretrained_model`` folder, as ``lerobot-eval --policy.p
 setting of the grid, runs LeRobot's ``eval_policy`` on the same fixed seeds and records the average max
 coverage (``avg_max_reward``, the paper's Push-T metric), the success rate, their standard errors and the
 network evaluations actually spent per action chunk (counted with a hook on the U-Net, so dopri5's
-adaptive count is measured, not assumed). ``cot`` checkpoints (any coupling) are swept over
-``solver:nfe`` settings; LeRobot ``diffusion`` checkpoints over their own sampler steps
-(``ddim:N`` / ``ddpm:N``). Writes ``nfe_sweep.json``, ``nfe_sweep.md`` and ``nfe_sweep.png``.
+adaptive count is measured, not assumed; ``adaflow:N`` reports the mean of each sample's own count, see
+``NfeCounter``). ``cot`` checkpoints (any coupling) are swept over ``solver:nfe`` settings, plus
+``adaflow:2`` for those trained with ``adaflow=true``; LeRobot ``diffusion`` checkpoints over their own
+sampler steps (``ddim:N`` / ``ddpm:N``). Writes ``nfe_sweep.json``, ``nfe_sweep.md`` and ``nfe_sweep.png``.
 
     lerobot-cot-nfe-sweep outputs/train/cot/checkpoints/last/pretrained_model --out outputs/sweep
     lerobot-cot-nfe-sweep --merge a/nfe_sweep.json b/nfe_sweep.json --out outputs/sweep_all
@@ -59,7 +60,8 @@ def sweep_checkpoint(
     cfg = load_config(path, device)
     if cfg.type not in ("cot", "diffusion"):
         raise ValueError(f"{path}: policy type {cfg.type!r}; the sweep knows 'cot' and 'diffusion'")
-    settings = parse_grid(grid or (COT_GRID if cfg.type == "cot" else DIFFUSION_GRID), cfg.type)
+    default = COT_GRID + (",adaflow:2" if getattr(cfg, "adaflow", False) else "")  # a head: its sampler too
+    settings = parse_grid(grid or (default if cfg.type == "cot" else DIFFUSION_GRID), cfg.type)
     image_keys = [k for k in cfg.input_features if k.startswith("observation.image")]
     obs_type = "pixels_agent_pos" if image_keys else "environment_state_agent_pos"
     env_cfg = checked_env_config(cfg, make_env_config(
@@ -126,7 +128,8 @@ def write_report(checkpoints: list[dict], out_dir: Path) -> None:
     (out_dir / "nfe_sweep.md").write_text("\n".join(lines) + "\n")
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    markers = {"euler": "o", "midpoint": "s", "rk4": "^", "dopri5": "*", "ddim": "D", "ddpm": "P"}
+    markers = {"euler": "o", "midpoint": "s", "rk4": "^", "dopri5": "*", "adaflow": "X"}
+    markers.update({"ddim": "D", "ddpm": "P"})
     for ck in checkpoints:
         rows = sorted(ck["results"], key=lambda r: r["nfe_per_chunk"])
         x = [r["nfe_per_chunk"] for r in rows]
@@ -142,7 +145,8 @@ def write_report(checkpoints: list[dict], out_dir: Path) -> None:
         ax.set_title(title)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.text(0.5, -0.02, "markers: o euler, s midpoint, * dopri5, D DDIM, P DDPM", ha="center", fontsize=8)
+    legend = "markers: o euler, s midpoint, * dopri5, X adaflow, D DDIM, P DDPM"
+    fig.text(0.5, -0.02, legend, ha="center", fontsize=8)
     fig.tight_layout()
     fig.savefig(out_dir / "nfe_sweep.png", dpi=120, bbox_inches="tight")
     plt.close(fig)

@@ -18,7 +18,8 @@ import numpy as np
 def parse_grid(spec: str, policy_type: str) -> list[tuple[str, int | None]]:
     """``"euler:1,midpoint:2,dopri5"`` -> ``[("euler", 1), ("midpoint", 2), ("dopri5", None)]``."""
     out: list[tuple[str, int | None]] = []
-    allowed = {"cot": {"euler", "midpoint", "rk4", "dopri5"}, "diffusion": {"ddim", "ddpm"}}[policy_type]
+    cot = {"euler", "midpoint", "rk4", "dopri5", "adaflow"}  # adaflow:N, N = the most steps per sample
+    allowed = {"cot": cot, "diffusion": {"ddim", "ddpm"}}[policy_type]
     for item in filter(None, (s.strip() for s in spec.split(","))):
         name, _, n = item.partition(":")
         if name not in allowed:
@@ -53,13 +54,21 @@ def apply_setting(policy: Any, solver: str, nfe: int | None) -> None:
 
 
 class NfeCounter:
-    """Counts U-Net calls and chunk predictions, so NFE per chunk is measured."""
+    """Counts U-Net calls and chunk predictions, so NFE per chunk is measured.
+
+    A hooked U-Net call counts once however many samples of the batch it evaluates. With
+    ``solver="adaflow"`` each sample stops when it reaches t = 1 and later calls evaluate only the
+    others, so the policy's ``last_nfe`` (the batch mean of each sample's own count) is recorded too and
+    :meth:`per_chunk` reports it; :meth:`calls_per_chunk` is always the batch-level count.
+    """
 
     def __init__(self, policy: Any):
         from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
 
         self.unet_calls = 0
         self.chunks = 0
+        self.sample_nfe = 0.0  # sum over adaflow chunks of the policy's per-sample mean NFE
+        self.sample_chunks = 0
         self._hooks = [
             m.register_forward_hook(self._on_unet)
             for m in policy.modules()
@@ -72,7 +81,11 @@ class NfeCounter:
 
         def counted(*args: Any, **kwargs: Any) -> Any:
             self.chunks += 1
-            return self._orig(*args, **kwargs)
+            out = self._orig(*args, **kwargs)
+            if getattr(policy.config, "solver", None) == "adaflow" and policy.last_nfe is not None:
+                self.sample_nfe += float(policy.last_nfe)
+                self.sample_chunks += 1
+            return out
 
         policy.predict_action_chunk = counted
 
@@ -80,7 +93,8 @@ class NfeCounter:
         self.unet_calls += 1
 
     def reset(self) -> None:
-        self.unet_calls = self.chunks = 0
+        self.unet_calls = self.chunks = self.sample_chunks = 0
+        self.sample_nfe = 0.0
 
     def close(self) -> None:
         """Remove the hooks and give the policy back its own ``predict_action_chunk``."""
@@ -91,6 +105,13 @@ class NfeCounter:
             del self._policy.predict_action_chunk
 
     def per_chunk(self) -> float:
+        """Network evaluations per chunk and sample (adaflow: each sample's own, averaged)."""
+        if self.sample_chunks:
+            return self.sample_nfe / self.sample_chunks
+        return self.calls_per_chunk()
+
+    def calls_per_chunk(self) -> float:
+        """Batch-level U-Net calls per chunk prediction."""
         return self.unet_calls / max(self.chunks, 1)
 
 
@@ -199,6 +220,14 @@ def run_settings(
     (LeRobot's ``make_env`` result) are closed at the end, whatever happens."""
     counter = None
     try:
+        if (
+            any(solver == "adaflow" for solver, _ in settings)
+            and getattr(policy, "variance_head", None) is None
+        ):
+            raise ValueError(
+                f"{label}: grid setting 'adaflow' needs a checkpoint trained with adaflow=true (a variance "
+                "head); this one has none. See docs/guide.md, AdaFlow baseline."
+            )
         counter = NfeCounter(policy)
         rows = []
         for solver, nfe in settings:
@@ -206,7 +235,8 @@ def run_settings(
             counter.reset()
             t0 = time.perf_counter()
             metrics = evaluate(solver, nfe)
-            row = {"solver": solver, "nfe_setting": nfe, "nfe_per_chunk": counter.per_chunk(), **metrics}
+            row = {"solver": solver, "nfe_setting": nfe, "nfe_per_chunk": counter.per_chunk(),
+                   "unet_calls_per_chunk": counter.calls_per_chunk(), **metrics}  # fmt: skip
             row["seconds"] = time.perf_counter() - t0
             rows.append(row)
             print(

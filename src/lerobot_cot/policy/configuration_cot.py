@@ -11,10 +11,14 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
-from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
+from lerobot.optim.schedulers import (
+    ConstantWithWarmupSchedulerConfig,
+    CosineAnnealingWithWarmupSchedulerConfig,
+    LRSchedulerConfig,
+)
 from lerobot.utils.constants import OBS_STATE
 
-from lerobot_cot.core.coupling import COUPLINGS
+from lerobot_cot.core.coupling import BLOCK_SCALINGS, COUPLINGS, GAMMA_RULES
 from lerobot_cot.core.solvers import SOLVERS, check_solver
 
 _POSITIVE_INTS = (
@@ -26,7 +30,9 @@ _POSITIVE_INTS = (
     "pca_components",
     "coupler_batch_size",
     "coupler_in_memory_max_mb",
+    "coupling_pool",
     "ode_max_nfe",
+    "adaflow_hidden_dim",
 )
 
 # The valid range of every checked field, in words: used by the errors and the README's table.
@@ -38,6 +44,8 @@ FIELD_RANGES: dict[str, str] = {
     "num_inference_steps": "an integer >= 1, a multiple of 2 for midpoint and of 4 for rk4",
     "gamma": "'auto' or a finite float >= 0",
     "gamma_ratio": "a finite float > 0",
+    "gamma_rule": f"one of {list(GAMMA_RULES)}",
+    "coupler_block_scaling": f"one of {list(BLOCK_SCALINGS)}",
     "num_clusters": "an integer >= 0 (0 = no clustering), at most the dataset's frames",
     "ode_atol": "a finite float > 0",
     "ode_rtol": "a finite float > 0",
@@ -58,6 +66,7 @@ FIELD_RANGES: dict[str, str] = {
     "optimizer_weight_decay": "a finite float >= 0",
     "optimizer_grad_clip_norm": "a finite float >= 0 (0 = no clipping)",
     "scheduler_warmup_steps": "an integer >= 0",
+    "adaflow_eta": "a finite float > 0",
 }
 
 
@@ -102,9 +111,23 @@ class CotConfig(PreTrainedConfig):
         gamma_ratio: With ``gamma="auto"``, gamma is set per batch so that
             ``gamma^2 * mean(||c0_i - c1_j||^2) = gamma_ratio * mean(||x0_i - x1_j||^2)``, both means
             over all batch pairs (i, j). 0 when all conditions of the batch are identical.
+        gamma_rule: How ``gamma="auto"`` sets gamma (ignored for a float gamma). ``paper``: the rule
+            above (squared terms in the ratio ``gamma_ratio``). ``official``: the authors' code's
+            ``gamma = gamma_ratio * mean(||x0_i - x1_j||) / mean(||c0_i - c1_j||)``, unsquared
+            distances over all batch pairs; the cost and the plan are the same.
+        coupling_pool: Solve the coupling on a pool of this many consecutive training batches at once
+            (P x B noise and actions), then train on the pool's pairs over the next P steps, B random
+            pairs per step. 1 = per batch. Holds P - 1 batches between steps (about 2P while a pool is
+            split) and solves one (P B) x (P B) assignment per P steps. Not checkpointed.
+            The first P - 1 batches of a run (or resume) are trained per batch while the first pool
+            fills, and again in it; with P > 1 per-sample losses belong to the pooled pairs, not the
+            incoming batch (no LeRobot sample weighting).
         num_clusters: k-means clusters K of the condition coupler; 0 = COT on the continuous features.
             K = 1 reduces COT to OT-CFM.
         pca_components: PCA components of the flattened image history.
+        coupler_block_scaling: ``per_block`` (ours): the PCA block and each state block are scaled to
+            total variance 1 before k-means. ``none`` (the paper's and its code's): PCA features and
+            states are joined as they are. Part of the coupler's fingerprint (cache and checkpoint).
         coupler_seed: Seed of the coupler fit (PCA sketch, k-means init).
         coupler_path: A coupler file to use instead of fitting (its fingerprint must match the dataset
             and these settings).
@@ -117,16 +140,19 @@ class CotConfig(PreTrainedConfig):
             coupler on the training dataset instead of requiring the stored one to match it.
 
     Inference:
-        solver: ``euler``, ``midpoint``, ``rk4`` or adaptive ``dopri5``.
+        solver: ``euler``, ``midpoint``, ``rk4``, adaptive ``dopri5``, or ``adaflow`` (AdaFlow's per-sample
+            Euler steps sized by the variance head; needs ``adaflow=true`` and a trained head).
         num_inference_steps: Network evaluations per chunk (NFE) for the fixed-step solvers; must be
-            a multiple of the solver's evaluations per step (1, 2, 4). Ignored by ``dopri5``.
+            a multiple of the solver's evaluations per step (1, 2, 4). Ignored by ``dopri5``. For
+            ``adaflow`` the most Euler steps (= evaluations) a sample may take, N: each step is at least
+            ``1 / N`` long.
         ode_atol, ode_rtol: dopri5 tolerances.
         ode_max_nfe: dopri5 never spends more evaluations than this: it stops with an error instead of
             starting a step (6 evaluations) that would pass it. Its step size is shared by the batch.
         clip_actions: Clip the sampled (normalised) chunk to [-1, 1], the MIN_MAX range.
         compile_unet: Run the U-Net through ``torch.compile`` when sampling (compiled on the first chunk,
             which then takes seconds to minutes; later chunks are faster, see benchmarks/README.md).
-            Training is not compiled.
+            Training is not compiled, nor is ``solver="adaflow"`` (its feature hook needs the eager U-Net).
 
     Training:
         do_mask_loss_for_padding: Leave copy-padded actions past an episode's end out of the loss.
@@ -137,6 +163,15 @@ class CotConfig(PreTrainedConfig):
         optimizer_lr, optimizer_betas, optimizer_eps, optimizer_weight_decay, optimizer_grad_clip_norm:
             AdamW preset (lerobot-train's ``--optimizer.*`` overrides it).
         scheduler_warmup_steps: Linear warm-up steps of the cosine learning-rate schedule.
+
+    AdaFlow baseline (Hu et al., 2024; docs/guide.md):
+        adaflow: Add AdaFlow's variance head (a 2-layer MLP on the U-Net's mid-block features) and train
+            only it, every flow parameter (and the EMA copy) frozen: ``forward`` returns its Gaussian NLL
+            and the scheduler preset is a constant learning rate. Set it on a trained checkpoint
+            (``--policy.path``); one saved without a head gets a fresh one.
+        adaflow_eta: Step size ``h = min(max(adaflow_eta / sigma, 1 / num_inference_steps), 1 - t)``, with
+            ``sigma`` the head's estimate at the current ``(x_t, t, o)``.
+        adaflow_hidden_dim: Hidden width of the variance head.
     """
 
     # Inputs / outputs
@@ -175,8 +210,11 @@ class CotConfig(PreTrainedConfig):
     coupling: str = "cot"
     gamma: str = "auto"
     gamma_ratio: float = 10.0
+    gamma_rule: str = "paper"
+    coupling_pool: int = 1
     num_clusters: int = 64
     pca_components: int = 100
+    coupler_block_scaling: str = "per_block"
     coupler_seed: int = 0
     coupler_path: str | None = None
     coupler_cache_dir: str | None = None
@@ -208,6 +246,11 @@ class CotConfig(PreTrainedConfig):
     optimizer_grad_clip_norm: float = 10.0
     scheduler_warmup_steps: int = 500
 
+    # AdaFlow baseline
+    adaflow: bool = False
+    adaflow_eta: float = 0.5
+    adaflow_hidden_dim: int = 256
+
     def __post_init__(self):
         super().__post_init__()
         self.gamma = str(self.gamma)
@@ -219,6 +262,11 @@ class CotConfig(PreTrainedConfig):
             if not ok:
                 raise ValueError(f"`{name}` must be {FIELD_RANGES[name]}; got {getattr(self, name)!r}.")
         check_solver(self.solver, self.num_inference_steps)
+        if self.solver == "adaflow" and not self.adaflow:
+            raise ValueError(
+                "`solver`='adaflow' needs a trained variance head, and `adaflow`=false builds none: train one "
+                "with --policy.path=<checkpoint> --policy.adaflow=true --policy.solver=adaflow (docs/guide.md)."
+            )
 
     def _checks(self) -> dict[str, bool]:
         """One validity check per field with a range (FIELD_RANGES says it in words)."""
@@ -244,6 +292,8 @@ class CotConfig(PreTrainedConfig):
                 "num_inference_steps": pos_int(self.num_inference_steps),
                 "gamma": self.gamma == "auto" or (math.isfinite(g) and g >= 0),
                 "gamma_ratio": finite_pos(self.gamma_ratio),
+                "gamma_rule": self.gamma_rule in GAMMA_RULES,
+                "coupler_block_scaling": self.coupler_block_scaling in BLOCK_SCALINGS,
                 "num_clusters": isinstance(self.num_clusters, int) and self.num_clusters >= 0,
                 "ode_atol": finite_pos(self.ode_atol),
                 "ode_rtol": finite_pos(self.ode_rtol),
@@ -272,6 +322,7 @@ class CotConfig(PreTrainedConfig):
                 and self.optimizer_grad_clip_norm >= 0,
                 "scheduler_warmup_steps": isinstance(self.scheduler_warmup_steps, int)
                 and self.scheduler_warmup_steps >= 0,
+                "adaflow_eta": finite_pos(self.adaflow_eta),
             }
         )
         return checks
@@ -287,7 +338,9 @@ class CotConfig(PreTrainedConfig):
         return AdamWConfig(lr=self.optimizer_lr, betas=self.optimizer_betas, eps=self.optimizer_eps,
                            weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm)  # fmt: skip
 
-    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:
+    def get_scheduler_preset(self) -> LRSchedulerConfig:
+        if self.adaflow:  # AdaFlow's head is trained at a constant learning rate
+            return ConstantWithWarmupSchedulerConfig(num_warmup_steps=0)
         return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:

@@ -41,6 +41,7 @@ def make_coupler(config: CotConfig) -> ConditionCoupler:
         state_dims=state_dims,
         pca_components=config.pca_components,
         num_clusters=config.num_clusters,
+        block_scaling=config.coupler_block_scaling,
     )
 
 
@@ -82,6 +83,10 @@ def coupler_fingerprint(config: CotConfig, dataset_meta: Any) -> str:
         "num_clusters": config.num_clusters,
         "seed": config.coupler_seed,
     }
+    if config.coupler_block_scaling != "per_block":
+        # Only when not the default: the fingerprints of existing caches and checkpoints (all per_block)
+        # stay valid, and a coupler fit with the other setting is another cache file and refused on load.
+        payload["block_scaling"] = config.coupler_block_scaling
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 

@@ -10,6 +10,7 @@ import copy
 import functools
 import os
 import tempfile
+import warnings
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -30,9 +31,11 @@ from torch import Tensor, nn
 from lerobot_cot.core.coupling import couple
 from lerobot_cot.core.flow import flow_matching_loss, interpolate, sample_time
 from lerobot_cot.core.io import atomic_write
+from lerobot_cot.core.pool import CouplingPool
 from lerobot_cot.core.solvers import integrate
 from lerobot_cot.eval.settings import read_eval_metrics
 
+from .adaflow import VarianceHead, adaflow_forward, adaflow_sample, load_missing_head
 from .configuration_cot import CotConfig
 from .coupler_data import coupler_blocks, coupler_fingerprint, make_coupler, prepare_coupler
 
@@ -115,14 +118,18 @@ class CotModel(nn.Module):
 
     def sample(
         self, global_cond: Tensor, noise: Tensor | None = None, generator: torch.Generator | None = None
-    ) -> tuple[Tensor, int]:
-        """Integrate the flow from noise to a (normalised) action chunk; returns it and the NFE used."""
+    ) -> tuple[Tensor, int | float]:
+        """Integrate the flow from noise to a (normalised) action chunk; returns it and the NFE used
+        (``solver="adaflow"``: the mean over the batch of each sample's own count, a float)."""
         cfg = self.config
         if noise is None:
             shape = (global_cond.shape[0], cfg.horizon, cfg.action_feature.shape[0])
             noise = torch.randn(
                 shape, device=global_cond.device, dtype=global_cond.dtype, generator=generator
             )
+        if cfg.solver == "adaflow":  # per-sample Euler steps sized by the policy's head (policy/adaflow.py)
+            x, per_sample = adaflow_sample(self, self.__dict__.get("variance_head"), global_cond, noise)
+            return (x.clamp(-1, 1) if cfg.clip_actions else x), per_sample.double().mean().item()
         x, nfe = integrate(
             lambda t, x: self.velocity(t, x, global_cond),
             noise,
@@ -169,10 +176,24 @@ class CotPolicy(PreTrainedPolicy):
             self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
             # one config for both: sampler settings changed on policy.config must reach the EMA copy
             self.ema_model.config = self.config
+        self.variance_head: VarianceHead | None = None
+        if config.adaflow:  # AdaFlow baseline: the flow is frozen, only the variance head trains
+            self.model.requires_grad_(False)
+            self.variance_head = VarianceHead(config.down_dims[-1], config.adaflow_hidden_dim)
+        for m in (self.model, self.ema_model):
+            if m is not None:  # a reference outside the module tree: one head, keys `variance_head.*`
+                m.__dict__["variance_head"] = self.variance_head
         self.coupler = make_coupler(config) if config.coupling == "cot" else None
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
-        self.last_nfe: int | None = None
+        # coupling_pool > 1: the batches being pooled (not a buffer: never checkpointed, see core/pool.py)
+        self._coupling_pool = CouplingPool(config.coupling_pool) if config.coupling_pool > 1 else None
+        self.last_nfe: int | float | None = None
         loading = kwargs.get("_loading_pretrained", False) or bool(config.pretrained_path)
+        if config.adaflow and dataset_meta is not None and not loading:
+            raise ValueError(
+                "`adaflow`=true trains AdaFlow's variance head on an already trained flow, which stays "
+                "frozen; start from a checkpoint: --policy.path=<run>/checkpoints/last/pretrained_model."
+            )
         if self.coupler is not None and dataset_meta is not None and not loading:
             prepare_coupler(self.coupler, config, dataset_meta)
         self._queues: dict[str, deque] = {}
@@ -250,7 +271,7 @@ class CotPolicy(PreTrainedPolicy):
         except (SafetensorError, OSError) as e:
             raise ValueError(f"cannot read checkpoint file {model_file}: {e}") from e
         own = model.state_dict()
-        missing = sorted(set(own) - set(tensors))
+        missing = load_missing_head(model, sorted(set(own) - set(tensors)))  # adaflow: a fresh head
         unexpected = sorted(set(tensors) - set(own))
         shapes = [f"{k}: {tuple(tensors[k].shape)} in file, {tuple(own[k].shape)} here"
                   for k in own if k in tensors and tensors[k].shape != own[k].shape]  # fmt: skip
@@ -263,7 +284,8 @@ class CotPolicy(PreTrainedPolicy):
         bad = [k for k, t in tensors.items() if t.is_floating_point() and not torch.isfinite(t).all()]
         if bad:
             raise ValueError(f"checkpoint file {model_file} holds NaN or inf in {bad[:4]}")
-        model.load_state_dict(tensors, strict=True)
+        # not strict only when load_missing_head let a whole head be missing (it keeps its fresh init)
+        model.load_state_dict(tensors, strict=set(own) <= set(tensors))
         return model
 
     def generate_model_card(
@@ -294,7 +316,19 @@ class CotPolicy(PreTrainedPolicy):
     # ---- LeRobot hooks ---------------------------------------------------------------------------
 
     def get_optim_params(self) -> Any:
+        if self.config.adaflow:  # the flow is frozen: the optimizer sees the variance head only
+            return self.variance_head.parameters()
         return self.model.parameters()
+
+    def train(self, mode: bool = True) -> "CotPolicy":
+        """``nn.Module.train``; with ``adaflow=true`` the frozen flow stays in eval mode (centred crops, no
+        norm-statistics updates), so the head learns on the features it sees when sampling."""
+        super().train(mode)
+        if self.config.adaflow:
+            self.model.eval()
+            if self.ema_model is not None:
+                self.ema_model.eval()
+        return self
 
     def reset(self) -> None:
         """Clear the observation and action queues; call on env.reset()."""
@@ -306,6 +340,9 @@ class CotPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def update(self) -> None:
         """Called by lerobot-train after each optimizer step: advance the EMA of the weights."""
+        if self.config.adaflow:  # only the head moved: the flow, its EMA and its step count stay as loaded
+            self.variance_head.num_updates += 1
+            return
         self.num_updates += 1
         if self.ema_model is None:
             return
@@ -373,36 +410,68 @@ class CotPolicy(PreTrainedPolicy):
         The dict holds coupling statistics for lerobot-train's log line: ``gamma``, the mean pairing
         cost before / after the coupling (``cost_before``, ``cost_after``), their action-only parts,
         and ``clusters`` (distinct condition clusters in the batch).
+
+        With ``coupling_pool`` = P > 1 in training mode, the batch joins a pool of P and the loss is on
+        B pairs of an earlier, complete pool (core/pool.py); the statistics are then the pool's, and
+        ``pooled`` is 1 (0 while the first pool fills and the batch is coupled alone).
         """
         batch = self._with_history(batch)
         if ACTION not in batch:
             raise KeyError("training batch has no 'action'.")
         self._check_finite(batch)
-        x1 = batch[ACTION]
+        if self.config.adaflow:  # the variance head's NLL, the flow frozen (policy/adaflow.py)
+            return adaflow_forward(self, batch, reduction=reduction)
         cfg = self.config
-        c1, clusters = None, None
-        if cfg.coupling == "cot":
-            if self.coupler is None or not self.coupler.is_fitted:
-                raise RuntimeError(
-                    "coupling='cot' needs a fitted condition coupler, and this policy has none: construct it "
-                    "with `dataset_meta` (lerobot-train does), load a checkpoint that holds one, set "
-                    "`coupler_path`, or train with coupling='independent' or 'ot'."
+        if cfg.coupling == "cot" and (self.coupler is None or not self.coupler.is_fitted):
+            raise RuntimeError(
+                "coupling='cot' needs a fitted condition coupler, and this policy has none: construct it "
+                "with `dataset_meta` (lerobot-train does), load a checkpoint that holds one, set "
+                "`coupler_path`, or train with coupling='independent' or 'ot'."
+            )
+        pooled = None
+        if self._coupling_pool is not None and self.training:  # eval batches never enter the pool
+            keys = [*self._obs_keys(), ACTION, *(["action_is_pad"] if "action_is_pad" in batch else [])]
+            pooled = self._coupling_pool.step({k: batch[k] for k in keys}, self._pair)
+            if reduction == "none":
+                warnings.warn(
+                    "coupling_pool > 1: the per-sample losses are those of pooled pairs, not of the incoming "
+                    "batch's samples, so weights computed from that batch do not apply to them.",
+                    stacklevel=2,
                 )
-            c1, clusters = self.coupler(*coupler_blocks(batch, cfg))
-        x0 = torch.randn_like(x1)
-        pairing = couple(x0, x1, cfg.coupling, c1=c1, gamma=cfg.gamma_value, gamma_ratio=cfg.gamma_ratio)
+        if pooled is not None:
+            batch, x0, info = pooled.batch, pooled.x0, {**pooled.info, "pooled": 1.0}
+        else:  # the per-batch coupling (and the warm-up of a pool: see core/pool.py)
+            x0, info = self._pair(batch)
+            if self._coupling_pool is not None:
+                info["pooled"] = 0.0
+        x1 = batch[ACTION]
         global_cond = self.model.encode(batch)
         t = sample_time(x1.shape[0], x1.device)
-        v = self.model.velocity(t, interpolate(pairing.x0, x1, t), global_cond)
+        v = self.model.velocity(t, interpolate(x0, x1, t), global_cond)
         mask = None
         if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
             mask = ~batch["action_is_pad"]
-        loss = flow_matching_loss(v, pairing.x0, x1, mask=mask, reduction=reduction)
+        loss = flow_matching_loss(v, x0, x1, mask=mask, reduction=reduction)
         if not bool(torch.isfinite(loss).all()):
             raise FloatingPointError(
                 f"the loss became non-finite at update {int(self.num_updates)}; lower optimizer_lr or check "
                 "the data. No checkpoint is written from a non-finite loss."
             )
+        return loss, info
+
+    def _pair(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """Noise paired with ``batch[ACTION]`` by ``config.coupling``, and the coupling's statistics.
+
+        Called on each training batch, or (``coupling_pool`` > 1) once on a pool of P batches joined.
+        """
+        cfg = self.config
+        x1 = batch[ACTION]
+        c1, clusters = None, None
+        if cfg.coupling == "cot":
+            c1, clusters = self.coupler(*coupler_blocks(batch, cfg))
+        x0 = torch.randn_like(x1)
+        pairing = couple(x0, x1, cfg.coupling, c1=c1, gamma=cfg.gamma_value, gamma_ratio=cfg.gamma_ratio,
+                         gamma_rule=cfg.gamma_rule)  # fmt: skip
         info = {
             "gamma": pairing.gamma,
             "cost_before": pairing.cost_before,
@@ -412,7 +481,7 @@ class CotPolicy(PreTrainedPolicy):
         }
         if clusters is not None:
             info["clusters"] = float(torch.unique(clusters).numel())
-        return loss, info
+        return pairing.x0, info
 
     # ---- inference -------------------------------------------------------------------------------
 
@@ -466,7 +535,10 @@ def card_section(config: CotConfig, train_cfg: Any | None = None) -> str:
         "coupling": c.coupling,
         "gamma": c.gamma,
         "gamma_ratio": c.gamma_ratio,
+        "gamma_rule": c.gamma_rule,
+        "coupling_pool": c.coupling_pool,
         "num_clusters": c.num_clusters,
+        "coupler_block_scaling": c.coupler_block_scaling,
         "pca_components": c.pca_components,
         "solver": c.solver,
         "num_inference_steps": c.num_inference_steps,
