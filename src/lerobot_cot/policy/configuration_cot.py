@@ -12,10 +12,12 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import OBS_STATE
 
 from lerobot_cot.core.coupling import COUPLINGS
 from lerobot_cot.core.solvers import SOLVERS, check_solver
+from lerobot_cot.policy.rtc import check_rtc_config
 
 _POSITIVE_INTS = (
     "n_obs_steps",
@@ -127,6 +129,10 @@ class CotConfig(PreTrainedConfig):
         compile_unet: Run the U-Net through ``torch.compile`` when sampling (compiled on the first chunk,
             which then takes seconds to minutes; later chunks are faster, see benchmarks/README.md).
             Training is not compiled.
+        rtc_config: Real-Time Chunking settings (LeRobot's ``RTCConfig``), or None for none.
+            ``lerobot-rollout --inference.type=rtc`` sets it from ``--inference.rtc.*``. Needs solver
+            euler or midpoint; ``execution_horizon`` at most ``horizon - n_obs_steps + 1``. The guidance
+            weight is capped at ``1 / (1 - t)`` per evaluation (see ``lerobot_cot.policy.rtc``).
 
     Training:
         do_mask_loss_for_padding: Leave copy-padded actions past an episode's end out of the loss.
@@ -192,6 +198,7 @@ class CotConfig(PreTrainedConfig):
     ode_max_nfe: int = 1000
     clip_actions: bool = True
     compile_unet: bool = False
+    rtc_config: RTCConfig | None = None
 
     # Training
     do_mask_loss_for_padding: bool = False
@@ -219,6 +226,7 @@ class CotConfig(PreTrainedConfig):
             if not ok:
                 raise ValueError(f"`{name}` must be {FIELD_RANGES[name]}; got {getattr(self, name)!r}.")
         check_solver(self.solver, self.num_inference_steps)
+        check_rtc_config(self)
 
     def _checks(self) -> dict[str, bool]:
         """One validity check per field with a range (FIELD_RANGES says it in words)."""

@@ -35,6 +35,7 @@ from lerobot_cot.eval.settings import read_eval_metrics
 
 from .configuration_cot import CotConfig
 from .coupler_data import coupler_blocks, coupler_fingerprint, make_coupler, prepare_coupler
+from .rtc import PrefixGuidance, check_rtc_config, executed_window
 
 
 def diffusion_module_config(config: CotConfig) -> DiffusionConfig:
@@ -114,17 +115,28 @@ class CotModel(nn.Module):
         return unet(x, t * self.config.time_scale, global_cond=global_cond)
 
     def sample(
-        self, global_cond: Tensor, noise: Tensor | None = None, generator: torch.Generator | None = None
+        self,
+        global_cond: Tensor,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        guidance: Any | None = None,
     ) -> tuple[Tensor, int]:
-        """Integrate the flow from noise to a (normalised) action chunk; returns it and the NFE used."""
+        """Integrate the flow from noise to a (normalised) action chunk; returns it and the NFE used.
+
+        ``guidance`` (a :class:`~lerobot_cot.policy.rtc.PrefixGuidance` factory: velocity fn -> velocity
+        fn) steers the sample towards a frozen prefix (Real-Time Chunking).
+        """
         cfg = self.config
         if noise is None:
             shape = (global_cond.shape[0], cfg.horizon, cfg.action_feature.shape[0])
             noise = torch.randn(
                 shape, device=global_cond.device, dtype=global_cond.dtype, generator=generator
             )
+        velocity = lambda t, x: self.velocity(t, x, global_cond)  # noqa: E731
+        if guidance is not None:
+            velocity = guidance(velocity)
         x, nfe = integrate(
-            lambda t, x: self.velocity(t, x, global_cond),
+            velocity,
             noise,
             solver=cfg.solver,
             num_inference_steps=cfg.num_inference_steps,
@@ -177,6 +189,19 @@ class CotPolicy(PreTrainedPolicy):
             prepare_coupler(self.coupler, config, dataset_meta)
         self._queues: dict[str, deque] = {}
         self.reset()
+        self.init_rtc_processor()
+
+    # ---- Real-Time Chunking (lerobot-rollout --inference.type=rtc) ------------------------------
+
+    def supports_rtc(self) -> bool:
+        """LeRobot's RTC engine asks this; ``init_rtc_processor`` checks the settings it then gives."""
+        return True
+
+    def init_rtc_processor(self) -> None:
+        """Check ``config.rtc_config`` (lerobot-rollout sets it, then calls this) and note whether RTC is on."""
+        check_rtc_config(self.config)
+        rtc = self.config.rtc_config
+        self.rtc_enabled = rtc is not None and rtc.enabled
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: Any, *, dataset_meta: Any | None = None, **kwargs: Any):
@@ -417,26 +442,56 @@ class CotPolicy(PreTrainedPolicy):
     # ---- inference -------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """The ``n_action_steps`` actions (B, n_action_steps, action_dim) from the current step.
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        execution_horizon: int | None = None,
+    ) -> Tensor:
+        """The next actions (B, n, action_dim) from the current step on.
 
-        With populated queues (during a rollout) the observation history comes from them; otherwise
-        the batch must hold observations with history (or single frames, which are repeated).
+        ``batch`` holds either observations with history (B, n_obs_steps, ...) or single frames (B, ...).
+        Single frames are appended to the policy's observation history, as ``select_action`` does, so
+        callers that only ever call this (LeRobot's RTC engine, the async policy server) still give the
+        network the previous observations it was trained with; a frame equal to the newest one in the
+        history (the same tick seen twice) is not appended again. Call ``reset()`` between episodes.
+
+        ``n`` is ``n_action_steps``, or with Real-Time Chunking on (``config.rtc_config``) every action
+        of the chunk from the current step on (``horizon - n_obs_steps + 1``): the RTC engine replaces
+        its queue with each new chunk and pads a short left-over with zeros, which the prefix guidance
+        would then pull towards. ``prev_chunk_left_over`` (normalised, index 0 = the current step) and
+        ``inference_delay`` turn on the prefix guidance (see :mod:`lerobot_cot.policy.rtc`).
         """
-        queues_populated = any(len(self._queues[k]) > 0 for k in self._obs_keys())
-        if queues_populated:
-            batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._obs_keys()}
-        else:
-            batch = self._with_history(batch)
+        batch = self._observation_window(batch)
         model = self.inference_model
-        actions, self.last_nfe = model.sample(model.encode(batch), noise=noise)
-        start = self.config.n_obs_steps - 1
-        return actions[:, start : start + self.config.n_action_steps]
+        start, most = executed_window(self.config)
+        guidance = None
+        if self.rtc_enabled and prev_chunk_left_over is not None:
+            prefix = prev_chunk_left_over.to(device=batch[self._obs_keys()[0]].device)
+            rtc = self.config.rtc_config
+
+            def guidance(velocity: Any) -> PrefixGuidance:
+                return PrefixGuidance(rtc, velocity, prefix, inference_delay or 0, start, execution_horizon)
+
+        actions, self.last_nfe = model.sample(model.encode(batch), noise=noise, guidance=guidance)
+        n = most if self.rtc_enabled else self.config.n_action_steps
+        return actions[:, start : start + n]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """One action (B, action_dim) per call; a new chunk is sampled every ``n_action_steps`` calls."""
         batch = {k: v for k, v in batch.items() if k != ACTION}
+        self._check_frame(batch)
+        self._queues = populate_queues(self._queues, batch)
+        if len(self._queues[ACTION]) == 0:
+            history = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._obs_keys()}
+            actions = self.predict_action_chunk(history, noise=noise)[:, : self.config.n_action_steps]
+            self._queues[ACTION].extend(actions.transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+    def _check_frame(self, batch: dict[str, Tensor]) -> None:
         for key in self._obs_keys():
             if key not in batch:
                 raise KeyError(f"observation {key!r} is missing (the policy expects {self._obs_keys()}).")
@@ -446,11 +501,21 @@ class CotPolicy(PreTrainedPolicy):
                     f"observation {key!r} has shape {tuple(batch[key].shape)}; expected (B, "
                     f"{', '.join(map(str, ft.shape))})."
                 )
-        self._queues = populate_queues(self._queues, batch)
-        if len(self._queues[ACTION]) == 0:
-            actions = self.predict_action_chunk(batch, noise=noise)
-            self._queues[ACTION].extend(actions.transpose(0, 1))
-        return self._queues[ACTION].popleft()
+
+    def _observation_window(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Observations with history: as given, or single frames joined to the kept history."""
+        keys = self._obs_keys()
+        first = self.config.input_features[keys[0]]
+        if keys[0] not in batch or batch[keys[0]].ndim != len(first.shape) + 1:
+            return self._with_history(batch)  # history given (or a shape error to report)
+        frame = {k: v for k, v in batch.items() if k in keys}
+        self._check_frame(frame)
+        queued = self._queues[keys[0]]
+        if queued and queued[-1].shape[0] != frame[keys[0]].shape[0]:
+            self.reset()  # another batch size: another rollout
+        if not (queued and all(torch.equal(self._queues[k][-1], frame[k]) for k in keys)):
+            self._queues = populate_queues(self._queues, frame)
+        return {k: torch.stack(list(self._queues[k]), dim=1) for k in keys}
 
 
 CARD_TAGS = ("cot", "flow-matching", "optimal-transport")

@@ -80,10 +80,23 @@ def run_expert_episode(env: Any, rng: np.random.Generator, params: ExpertParams,
     }
 
 
-def maze_features() -> dict[str, dict]:
+FEATURE_NAMES = {
+    # the env's own names (lerobot-eval --env.type=pointmaze)
+    "env": (["x", "y", "vx", "vy"], ["fx", "fy"]),
+    # the simulated robot's (lerobot-rollout --robot.type=cot_sim_pointmaze); LeRobot's deployment tools
+    # pass only ``*.pos`` / ``*.vel`` floats to a policy
+    "robot": (["x.pos", "y.pos", "x.vel", "y.vel"], ["fx.vel", "fy.vel"]),
+}
+
+
+def maze_features(names: str = "env") -> dict[str, dict]:
+    """Dataset features of the maze demonstrations, under the env's or the sim robot's names."""
+    if names not in FEATURE_NAMES:
+        raise ValueError(f"feature names must be one of {sorted(FEATURE_NAMES)}, got {names!r}")
+    state_names, action_names = FEATURE_NAMES[names]
     return {
-        "observation.state": {"dtype": "float32", "shape": (4,), "names": ["x", "y", "vx", "vy"]},
-        "action": {"dtype": "float32", "shape": (2,), "names": ["fx", "fy"]},
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": state_names},
+        "action": {"dtype": "float32", "shape": (2,), "names": action_names},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
         "next.done": {"dtype": "bool", "shape": (1,), "names": None},
@@ -99,8 +112,13 @@ def generate(
     params: ExpertParams | None = None,
     max_steps: int = 400,
     max_redraws: int = 100,
+    feature_names: str = "env",
 ) -> tuple[Any, list[dict]]:
-    """Write ``num_episodes`` successful demonstrations to ``out_dir``; return (dataset, episode summaries)."""
+    """Write ``num_episodes`` successful demonstrations to ``out_dir``; return (dataset, episode summaries).
+
+    ``feature_names="robot"`` names the features as the simulated robot ``cot_sim_pointmaze`` does, so a
+    policy trained on them runs on it through ``lerobot-rollout``; the values are the same.
+    """
     import datasets
     from lerobot.datasets import LeRobotDataset
     from tqdm import tqdm
@@ -110,11 +128,12 @@ def generate(
     out_dir = Path(out_dir)
     if out_dir.exists():
         raise FileExistsError(f"{out_dir} exists; the generator writes a new dataset folder")
+    features = maze_features(feature_names)  # refuse bad names before writing anything
     params = params or ExpertParams()
     datasets.disable_progress_bars()  # one bar per episode from save_episode otherwise
     rng = np.random.default_rng(seed)
     env = PointMazeRoutesEnv(layout=layout, render_mode=None)
-    ds = LeRobotDataset.create(repo_id, fps=FPS, features=maze_features(), root=out_dir, use_videos=False)
+    ds = LeRobotDataset.create(repo_id, fps=FPS, features=features, root=out_dir, use_videos=False)
     summaries: list[dict] = []
     redraws = 0
     with tqdm(total=num_episodes, desc="Generating maze demonstrations", unit="ep") as bar:
@@ -170,6 +189,12 @@ def run(argv: list[str] | None = None) -> None:
     p.add_argument("--waypoint-jitter", type=float, default=ExpertParams.waypoint_jitter)
     p.add_argument("--action-noise", type=float, default=ExpertParams.action_noise)
     p.add_argument(
+        "--feature-names",
+        default="env",
+        choices=sorted(FEATURE_NAMES),
+        help="'robot': name the features as --robot.type=cot_sim_pointmaze does (for lerobot-rollout)",
+    )
+    p.add_argument(
         "--plot", action="store_true", help="also draw the demonstrated paths to OUT_DIR/demos.png"
     )
     a = p.parse_args(argv)
@@ -177,7 +202,9 @@ def run(argv: list[str] | None = None) -> None:
     params = ExpertParams(
         value_noise=a.value_noise, waypoint_jitter=a.waypoint_jitter, action_noise=a.action_noise
     )
-    ds, summaries = generate(a.out_dir, a.episodes, a.seed, a.layout, a.repo_id, params)
+    ds, summaries = generate(
+        a.out_dir, a.episodes, a.seed, a.layout, a.repo_id, params, feature_names=a.feature_names
+    )
     routes = {tuple(map(tuple, s["path"])) for s in summaries}
     print(
         f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames, {len(routes)} distinct grid "

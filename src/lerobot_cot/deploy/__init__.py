@@ -1,0 +1,3 @@
+"""Deployment helpers: LeRobot's async-inference policy server with plugin policies
+(``lerobot-cot-policy-server``). The simulated robot for testing deployments is in
+:mod:`lerobot_cot.robots`; ``lerobot-rollout`` (sync and RTC) needs nothing from here."""

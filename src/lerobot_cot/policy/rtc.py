@@ -1,0 +1,130 @@
+"""Real-Time Chunking (RTC) for the COT policy, on LeRobot's ``RTCProcessor``.
+
+RTC (Black et al., 2025) samples the next chunk while the robot still executes the current one and
+steers the sampler so that the new chunk's first actions continue the ones the robot will execute
+during inference (the "frozen prefix"). LeRobot's :class:`~lerobot.policies.rtc.modeling_rtc.RTCProcessor`
+implements it for pi0's conventions; three things differ here, and this module adapts them:
+
+* **Time.** LeRobot's processor follows pi0: flow time runs from 1 (noise) to 0 (actions) and the clean
+  estimate is ``x - time * v``. Ours runs from 0 to 1 with ``v = x1 - x0``, so the processor gets
+  ``time = 1 - t`` and ``-v``, and its result is negated back (as LeRobot's EVO1 does).
+* **Where the prefix sits.** The U-Net's chunk covers ``horizon`` steps starting ``n_obs_steps - 1``
+  steps in the past; the executed actions start at index ``start = n_obs_steps - 1``. The chunk is
+  rolled by ``-start`` before the processor sees it, so the prefix lines up with the executed window
+  (the ``start`` past steps land at the end, where the prefix weights are zero).
+* **The guidance weight at 1-4 steps.** The processor's correction is ``(prefix - x1_hat) * w_prefix``
+  with the clean estimate ``x1_hat = x + (1 - t) v`` (no Jacobian: ``v`` is treated as constant). With
+  guidance weight ``g`` the guided velocity is ``v + g (prefix - x1_hat)`` on frozen positions, and with
+  ``g = 1 / (1 - t)`` it is exactly ``(prefix - x) / (1 - t)``: the straight path from ``x`` to the
+  prefix, which euler and midpoint integrate exactly (the solution is linear in t), so the prefix is
+  reproduced at any step count. A larger ``g`` overshoots: one euler step from ``t`` of size ``h`` multiplies the prefix error
+  by ``1 - h g``, which is ``-9`` for LeRobot's default cap of 10 at one step. So the weight used is
+  ``min(max_guidance_weight, 1 / (1 - t_stage))`` at each network evaluation, in place of pi0's
+  formula (which is >= 2 everywhere and needs the cap of 10 only near t = 0). The processor computes the
+  correction (its prefix-weight schedule, padding and debug tracking) at unit weight; the weight is
+  applied here.
+
+``dopri5`` is refused (its step sizes are not known in advance and its error control fights the
+guidance), and so is ``rk4`` (its last evaluation is at t = 1, where ``1 / (1 - t)`` has no value).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import Tensor
+
+
+RTC_SOLVERS = ("euler", "midpoint")  # every evaluation at t < 1, so the guided field is defined
+
+
+def executed_window(config: Any) -> tuple[int, int]:
+    """(first index, most actions) of the chunk that a rollout can execute from the current step."""
+    start = config.n_obs_steps - 1
+    return start, config.horizon - start
+
+
+def check_rtc_config(config: Any) -> None:
+    """Raise a ValueError naming the setting when ``config.rtc_config`` cannot be used with this policy."""
+    rtc = config.rtc_config
+    if rtc is None or not rtc.enabled:
+        return
+    if config.solver not in RTC_SOLVERS:
+        why = {
+            "dopri5": "it is adaptive: its steps are not known in advance and its error control fights the "
+            "guidance",
+            "rk4": "its last evaluation is at t = 1, where the straight path to the prefix is undefined, so "
+            "the prefix is not reproduced",
+        }.get(config.solver, "")
+        raise ValueError(
+            f"Real-Time Chunking needs solver euler or midpoint; solver={config.solver!r} is refused: {why}. "
+            "Pass --policy.solver=euler (or midpoint) with --policy.num_inference_steps."
+        )
+    _, most = executed_window(config)
+    if not 1 <= rtc.execution_horizon <= most:
+        raise ValueError(
+            f"rtc execution_horizon={rtc.execution_horizon} must be in [1, {most}]: the chunk holds "
+            f"horizon - n_obs_steps + 1 = {most} actions from the current step on."
+        )
+
+
+def guidance_weight(t: float, max_guidance_weight: float) -> float:
+    """The guidance weight at flow time ``t`` (ours, 0 = noise): ``min(max, 1 / (1 - t))``."""
+    return min(max_guidance_weight, 1.0 / max(1.0 - t, 1e-6))
+
+
+class PrefixGuidance:
+    """The velocity function of a guided sample: wraps ``v(t, x)`` for one chunk.
+
+    ``prefix`` is (B, L, A) or (L, A) in normalised action space, aligned with the executed window
+    (index 0 = the action at the current step); ``inference_delay`` of its actions are frozen (weight 1),
+    the rest fade out linearly up to ``execution_horizon`` (LeRobot's schedule).
+    """
+
+    def __init__(
+        self,
+        rtc_config: Any,
+        velocity: Any,
+        prefix: Tensor,
+        inference_delay: int,
+        start: int,
+        execution_horizon: int | None = None,
+        processor: Any | None = None,
+    ) -> None:
+        from lerobot.policies.rtc.modeling_rtc import RTCProcessor  # here: the config import stays light
+
+        self.max_guidance_weight = rtc_config.max_guidance_weight
+        # the correction at unit weight; pi0's weight formula is >= 2 everywhere, so a cap of 1 gives 1
+        self.unit = processor or RTCProcessor(dataclasses.replace(rtc_config, max_guidance_weight=1.0))
+        self.velocity = velocity
+        self.prefix = prefix
+        self.delay = int(inference_delay)
+        self.start = start
+        self.execution_horizon = execution_horizon or rtc_config.execution_horizon
+        self.weights: list[float] = []  # the weight used at each evaluation (for tests and logs)
+
+    def __call__(self, t: Tensor, x: Tensor) -> Tensor:
+        tau = float(t.reshape(-1)[0])  # fixed-step solvers evaluate the whole batch at one time
+        weight = guidance_weight(tau, self.max_guidance_weight)
+        self.weights.append(weight)
+        v_holder: list[Tensor] = []
+
+        def pi_velocity(x_rolled: Tensor) -> Tensor:
+            v = self.velocity(t, torch.roll(x_rolled, self.start, dims=1))
+            v_holder.append(v)
+            return -torch.roll(v, -self.start, dims=1)
+
+        unit = self.unit.denoise_step(
+            x_t=torch.roll(x, -self.start, dims=1),
+            prev_chunk_left_over=self.prefix,
+            inference_delay=self.delay,
+            time=1.0 - tau,
+            original_denoise_step_partial=pi_velocity,
+            execution_horizon=self.execution_horizon,
+        )
+        v = v_holder[0]
+        # unit = -v_rolled - correction, so the correction in our frame is -(unit + v_rolled)
+        correction = -(unit + torch.roll(v, -self.start, dims=1))
+        return v + weight * torch.roll(correction, self.start, dims=1)

@@ -1,0 +1,174 @@
+"""Deployment end to end on the simulated robot, in subprocesses, on localhost only:
+lerobot-rollout with sync and Real-Time Chunking inference, and LeRobot's async robot client against
+lerobot-cot-policy-server.
+
+Rates are checked in ticks of the robot's clock, never in wall-clock time: at 20 ticks per second a
+tiny network has 50 ms per tick, so "an action arrived in at least half the ticks" leaves a busy
+machine a wide margin while still failing a rollout that stalls or sends nothing.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import time
+
+import pytest
+
+from helpers import BIN, SMALL_ARGS, offline_env, run
+
+pytest.importorskip("gymnasium_robotics")
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A tiny cot policy trained on maze demonstrations written under the robot's feature names."""
+    tmp = tmp_path_factory.mktemp("deploy")
+    env = offline_env(tmp)
+    run([str(BIN / "lerobot-cot-maze-demos"), str(tmp / "demos"), "--episodes=6", "--feature-names=robot"], env)
+    info = json.loads((tmp / "demos" / "meta" / "info.json").read_text())
+    assert info["features"]["observation.state"]["names"] == ["x.pos", "y.pos", "x.vel", "y.vel"]
+    assert info["features"]["action"]["names"] == ["fx.vel", "fy.vel"]
+    run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=cot",
+            "--dataset.repo_id=local/pointmaze_two_routes",
+            f"--dataset.root={tmp / 'demos'}",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            "--wandb.enable=false",
+            "--steps=10",
+            "--batch_size=8",
+            "--save_freq=10",
+            "--num_workers=0",
+            "--policy.num_clusters=4",
+            f"--output_dir={tmp / 'out'}",
+            *SMALL_ARGS,
+        ],
+        env,
+    )
+    return tmp, env, tmp / "out" / "checkpoints" / "last" / "pretrained_model"
+
+
+def robot_log(path):
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    actions = [r for r in records if r["event"] == "action"]
+    summary = next(r for r in records if r["event"] == "summary")
+    return actions, summary
+
+
+def check_actions_per_tick(actions, summary):
+    """Actions arrive in tick order, in at least half the ticks, and the robot's counters agree: every
+    tick not counted as missed ran on a new action; a second action within one tick only follows a
+    late one (it arrived after its tick had passed)."""
+    ticks = [a["tick"] for a in actions]
+    assert ticks == sorted(ticks)
+    assert summary["ticks"] >= 20, summary
+    on_time = summary["ticks"] - summary["missed_ticks"]
+    assert on_time >= summary["ticks"] / 2, summary
+    assert len(set(ticks)) >= on_time - 1, summary
+    assert len(actions) - len(set(ticks)) <= summary["missed_ticks"], summary
+    assert summary["actions"] == len(actions) and summary["ignored_actions"] == 0
+
+
+def rollout(tmp, env, ckpt, name, *extra):
+    log = tmp / f"{name}.jsonl"
+    out = run(
+        [
+            str(BIN / "lerobot-rollout"),
+            "--strategy.type=base",
+            "--robot.type=cot_sim_pointmaze",
+            f"--robot.log_path={log}",
+            "--robot.fps=20",
+            "--fps=20",
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            "--duration=3",
+            "--return_to_initial_position=false",
+            *extra,
+        ],
+        env,
+    )
+    return out, *robot_log(log)
+
+
+def test_sync_rollout_sends_an_action_every_tick(checkpoint):
+    tmp, env, ckpt = checkpoint
+    out, actions, summary = rollout(tmp, env, ckpt, "sync", "--inference.type=sync")
+    assert "Rollout finished" in out
+    check_actions_per_tick(actions, summary)
+    assert all(-1 <= v <= 1 for a in actions for v in a["action"])
+
+
+def test_rtc_rollout_runs_the_guided_sampler(checkpoint):
+    tmp, env, ckpt = checkpoint
+    out, actions, summary = rollout(
+        tmp, env, ckpt, "rtc", "--inference.type=rtc", "--inference.rtc.execution_horizon=8",
+        "--policy.solver=euler", "--policy.num_inference_steps=1",
+    )  # fmt: skip
+    assert "Rollout finished" in out
+    assert "RTC inference error" not in out and "not supported" not in out
+    check_actions_per_tick(actions, summary)
+
+
+def test_rtc_rollout_refuses_dopri5_with_one_line(checkpoint):
+    tmp, env, ckpt = checkpoint
+    proc = subprocess.run(
+        [str(BIN / "lerobot-rollout"), "--strategy.type=base", "--robot.type=cot_sim_pointmaze",
+         f"--policy.path={ckpt}", "--policy.device=cpu", "--policy.solver=dopri5", "--inference.type=rtc",
+         "--duration=1", "--return_to_initial_position=false"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "solver='dopri5' is refused" in proc.stdout + proc.stderr
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_async_policy_server_serves_the_robot_client(checkpoint):
+    pytest.importorskip("grpc")
+    tmp, env, ckpt = checkpoint
+    port = free_port()
+    log = tmp / "async.jsonl"
+    server = subprocess.Popen(
+        [str(BIN / "lerobot-cot-policy-server"), "--host=127.0.0.1", f"--port={port}", "--fps=50"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp,
+    )  # fmt: skip
+    client = None
+    try:
+        client = subprocess.Popen(
+            [str(BIN / "python"), "-m", "lerobot.async_inference.robot_client",
+             f"--server_address=127.0.0.1:{port}", "--robot.type=cot_sim_pointmaze", f"--robot.log_path={log}",
+             "--robot.fps=50", "--fps=50", "--policy_type=cot", f"--pretrained_name_or_path={ckpt}",
+             "--actions_per_chunk=8", "--policy_device=cpu"],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp,
+        )  # fmt: skip
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and client.poll() is None:
+            if log.is_file() and log.read_text().count('"event": "action"') >= 50:
+                break
+            time.sleep(0.5)
+        assert client.poll() is None, client.communicate()[0][-3000:]
+        client.send_signal(signal.SIGINT)  # LeRobot's client runs until interrupted
+        client_out = client.communicate(timeout=60)[0]
+    finally:
+        if client is not None and client.poll() is None:
+            client.kill()
+        server.send_signal(signal.SIGINT)
+        server_out = server.communicate(timeout=60)[0]
+    assert "Client stopped" in client_out, client_out[-3000:]
+    assert server.returncode == 0, server_out[-3000:]
+    assert "policies accepted" in server_out and "'cot'" in server_out
+    assert "Traceback" not in server_out, server_out[-3000:]
+    assert "lerobot-cot-policy-server: stopped" in server_out
+    actions, summary = robot_log(log)  # the summary is written when the client disconnects the robot
+    assert len(actions) >= 50
+    assert all(-1 <= v <= 1 for a in actions for v in a["action"])
+    assert os.path.getsize(log) > 0 and summary["actions"] == len(actions)
