@@ -16,10 +16,12 @@ from lerobot.optim.schedulers import (
     CosineAnnealingWithWarmupSchedulerConfig,
     LRSchedulerConfig,
 )
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import OBS_STATE
 
 from lerobot_cot.core.coupling import BLOCK_SCALINGS, COUPLINGS, GAMMA_RULES
 from lerobot_cot.core.solvers import SOLVERS, check_solver
+from lerobot_cot.policy.rtc import check_rtc_config
 
 _POSITIVE_INTS = (
     "n_obs_steps",
@@ -153,6 +155,10 @@ class CotConfig(PreTrainedConfig):
         compile_unet: Run the U-Net through ``torch.compile`` when sampling (compiled on the first chunk,
             which then takes seconds to minutes; later chunks are faster, see benchmarks/README.md).
             Training is not compiled, nor is ``solver="adaflow"`` (its feature hook needs the eager U-Net).
+        rtc_config: Real-Time Chunking settings (LeRobot's ``RTCConfig``), or None for none.
+            ``lerobot-rollout --inference.type=rtc`` sets it from ``--inference.rtc.*``. Needs solver
+            euler or midpoint; ``execution_horizon`` at most ``horizon - n_obs_steps + 1``. The guidance
+            weight is capped at ``1 / (1 - t)`` per evaluation (see ``lerobot_cot.policy.rtc``).
 
     Training:
         do_mask_loss_for_padding: Leave copy-padded actions past an episode's end out of the loss.
@@ -230,6 +236,7 @@ class CotConfig(PreTrainedConfig):
     ode_max_nfe: int = 1000
     clip_actions: bool = True
     compile_unet: bool = False
+    rtc_config: RTCConfig | None = None
 
     # Training
     do_mask_loss_for_padding: bool = False
@@ -267,6 +274,7 @@ class CotConfig(PreTrainedConfig):
                 "`solver`='adaflow' needs a trained variance head, and `adaflow`=false builds none: train one "
                 "with --policy.path=<checkpoint> --policy.adaflow=true --policy.solver=adaflow (docs/guide.md)."
             )
+        check_rtc_config(self)
 
     def _checks(self) -> dict[str, bool]:
         """One validity check per field with a range (FIELD_RANGES says it in words)."""
