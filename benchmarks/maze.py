@@ -45,8 +45,13 @@ def main() -> None:
     p.add_argument("--parallel", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "maze_bench")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, default=None, help="results folder (required unless --train-only)")
+    p.add_argument("--train-only", action="store_true", help="train (or reuse) the checkpoints, evaluate nothing")
+    p.add_argument("--feature-names", default="env", choices=("env", "robot"),
+                   help="'robot': demonstrations under --robot.type=cot_sim_pointmaze's names (same values)")  # fmt: skip
     a = p.parse_args()
+    if a.out is None and not a.train_only:
+        p.error("--out is required unless --train-only")
     extra: list[str] = []
     eval_extra: list[str] = []
     if a.quick:
@@ -62,7 +67,8 @@ def main() -> None:
     if not info.is_file():
         if demos.exists():
             shutil.rmtree(demos)  # an interrupted earlier run
-        _run([sys.executable, "-m", "lerobot_cot.envs.pointmaze.demos", str(demos), f"--episodes={a.episodes}", "--seed=0", "--plot"],
+        _run([sys.executable, "-m", "lerobot_cot.envs.pointmaze.demos", str(demos), f"--episodes={a.episodes}", "--seed=0", "--plot",
+              f"--feature-names={a.feature_names}"],
              a.work / "logs" / "demos.log", 2)
 
     def train(method: str) -> dict:
@@ -91,6 +97,9 @@ def main() -> None:
     methods = [m for m in a.methods.split(",") if m]
     with ThreadPoolExecutor(max_workers=a.parallel) as pool:
         jobs = list(pool.map(train, methods))
+    if a.train_only:
+        print("\n".join(f"trained {j['name']}: {j['checkpoint']}" for j in jobs))
+        return
     cmd = [
         sys.executable, "-m", "lerobot_cot.eval.maze_eval", *[j["checkpoint"] for j in jobs], f"--out={a.work / f'eval_{tag}'}",
         f"--labels={','.join(j['method'] for j in jobs)}", f"--grid={a.grid}", f"--rollouts={a.rollouts}",
