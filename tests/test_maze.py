@@ -255,9 +255,25 @@ def test_train_then_lerobot_eval_and_maze_eval(demos):
         routed = np.mean([abs(f[-1, 1] - f[0, 1]) > 0.25 for f in firsts])
         assert r["first_chunk_routed"] == pytest.approx(routed)
         assert r["first_chunk_tv"] == pytest.approx(trajectory_variance(firsts), rel=1e-4)
+        # no rollout reached the goal: no steps-to-goal figure; the stalled steps are these paths'
+        every = [paths[f"tiny/euler {r['nfe_setting']}/{i}"] for i in range(3)]
+        speeds = [np.linalg.norm(np.diff(q, axis=0), axis=1) * 100 for q in every]
+        assert r["steps_to_goal"] is None  # NaN is written as null
+        assert r["stalled_steps"] == pytest.approx(np.mean([(v < 0.25).sum() for v in speeds]))
     assert (tmp / "tv" / "maze_eval.png").stat().st_size > 5000
     assert (tmp / "tv" / "maze_first_chunk.png").stat().st_size > 5000
     assert "| tiny | cot | euler 2 | 2.0 | 3 |" in (tmp / "tv" / "maze_eval.md").read_text()
+
+
+def test_closed_loop_costs_count_steps_and_stalls():
+    from lerobot_cot.eval.maze_eval import STALL_SPEED, closed_loop_costs
+
+    moving = np.cumsum(np.full((11, 2), 0.01), axis=0)  # 1.41 m/s at 100 steps per second
+    held = np.concatenate([moving, np.repeat(moving[-1:], 5, axis=0)])  # then 5 steps against a wall
+    slow = np.cumsum(np.full((8, 2), 0.1 * STALL_SPEED / 100), axis=0)  # a tenth of the threshold
+    steps, stalled = closed_loop_costs([moving, held, slow], fps=100)
+    assert steps.tolist() == [10, 15, 7]
+    assert stalled.tolist() == [0, 5, 7]
 
 
 def test_maze_eval_refuses_a_policy_that_reads_other_observations(tmp_path):

@@ -7,7 +7,9 @@ the successful rollouts and reports their Trajectory Variance (:mod:`lerobot_cot
 and the success rate. It also reports the first chunk alone (its ``n_action_steps`` run open loop from
 the start, before feedback can break a tie): the fraction of first chunks that move the ball more than
 ``ROUTE_COMMIT_M`` off the start row onto one of the routes, and their TV; ``maze_first_chunk.png``
-draws them. Writes ``maze_eval.json`` (summary), ``maze_paths.npz`` (the paths),
+draws them. And what a user sees in closed loop: the steps to reach the goal (successful rollouts) and
+the steps spent stalled, moving slower than ``STALL_SPEED`` (a ball held against a wall, or one
+hesitating between the routes), per rollout. Writes ``maze_eval.json`` (summary), ``maze_paths.npz`` (the paths),
 ``maze_eval.md`` and ``maze_eval.png`` (one panel of paths per checkpoint and setting: successful
 rollouts blue, failed ones red).
 
@@ -40,6 +42,10 @@ DEFAULT_GRID = "euler:1,euler:2,euler:5"
 # A first chunk "picks a route" when it moves the ball this far off the start row (the corridors are
 # 1 m above and below it; a chunk that averages the routes pushes straight at the wall in between).
 ROUTE_COMMIT_M = 0.25
+# A step is "stalled" when the ball moves slower than this (m/s). The demonstrations cruise at about
+# 1-3 m/s; below 0.25 m/s the ball is pressed against a wall, turning around, or starting from rest
+# (the first few steps of every rollout, demonstrations included, count too).
+STALL_SPEED = 0.25
 
 
 def rollout_paths(
@@ -76,6 +82,13 @@ def rollout_paths(
             paths.append(states[b, : last + 1, :2].astype(np.float64))
             success.append(bool(ok[b]))
     return paths, np.asarray(success, dtype=bool)
+
+
+def closed_loop_costs(paths: list[np.ndarray], fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per rollout: its steps (to the goal, for a successful one) and its steps slower than STALL_SPEED."""
+    steps = np.array([len(p) - 1 for p in paths])
+    stalled = np.array([int((np.linalg.norm(np.diff(p, axis=0), axis=1) * fps < STALL_SPEED).sum()) for p in paths])
+    return steps, stalled
 
 
 def default_label(path: Path) -> str:
@@ -122,6 +135,8 @@ def evaluate_checkpoint(
         # averaging shows before feedback can break the tie between the routes.
         first = [p[: cfg.n_action_steps + 1] for p in paths]
         routed = np.array([abs(f[-1, 1] - f[0, 1]) > ROUTE_COMMIT_M for f in first])
+        steps, stalled = closed_loop_costs(paths, env_cfg.fps)
+        to_goal = steps[ok]
         return {
             "n_rollouts": n_rollouts,
             "success_rate": float(ok.mean()),
@@ -130,6 +145,10 @@ def evaluate_checkpoint(
             "n_successful": len(kept),
             "first_chunk_routed": float(routed.mean()),
             "first_chunk_tv": trajectory_variance(first) if len(first) >= 2 else float("nan"),
+            "steps_to_goal": float(to_goal.mean()) if len(to_goal) else float("nan"),
+            "steps_to_goal_sem": sem(to_goal.astype(np.float64)) if len(to_goal) else float("nan"),
+            "stalled_steps": float(stalled.mean()),
+            "stalled_steps_sem": sem(stalled.astype(np.float64)),
             "paths": paths,
             "successes": ok.tolist(),
         }
@@ -138,7 +157,7 @@ def evaluate_checkpoint(
         return (
             f"success {r['success_rate']:.2f} TV {r['trajectory_variance']:.3f} ({r['n_successful']}/"
             f"{n_rollouts} successful) first chunk: routed {r['first_chunk_routed']:.2f} "
-            f"TV {r['first_chunk_tv']:.3f}"
+            f"TV {r['first_chunk_tv']:.3f}; steps to goal {r['steps_to_goal']:.1f}, stalled {r['stalled_steps']:.1f}"
         )
 
     rows = run_settings(policy, settings, evaluate, label or str(path), describe, envs)
@@ -174,8 +193,8 @@ def write_report(checkpoints: list[dict], out_dir: Path) -> None:
     )
     lines = [
         "| checkpoint | coupling | setting | NFE / chunk | rollouts | success rate | TV (successful) "
-        "| first chunk picks a route | first-chunk TV |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        f"| first chunk picks a route | first-chunk TV | steps to goal (successful) | stalled steps (< {STALL_SPEED} m/s) |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     panels: dict[str, list[np.ndarray]] = {}
     first_panels: dict[str, list[np.ndarray]] = {}
@@ -185,7 +204,9 @@ def write_report(checkpoints: list[dict], out_dir: Path) -> None:
             lines.append(
                 f"| {ck['label']} | {ck['coupling']} | {setting_name(r)} | {r['nfe_per_chunk']:.1f} | "
                 f"{r['n_rollouts']} | {r['success_rate']:.2f} ± {r['success_rate_sem']:.2f} | "
-                f"{r['trajectory_variance']:.3f} | {r['first_chunk_routed']:.2f} | {r['first_chunk_tv']:.3f} |"
+                f"{r['trajectory_variance']:.3f} | {r['first_chunk_routed']:.2f} | {r['first_chunk_tv']:.3f} | "
+                f"{r['steps_to_goal']:.1f} ± {r['steps_to_goal_sem']:.1f} | "
+                f"{r['stalled_steps']:.1f} ± {r['stalled_steps_sem']:.1f} |"
             )
             title = f"{ck['label']}, {setting_name(r)}: success {r['success_rate']:.2f}, TV {r['trajectory_variance']:.2f}"
             panels[title] = [np.asarray(p) for p in r["paths"]]
