@@ -8,6 +8,9 @@ sampled; RTC: the first action taken from LeRobot's ``ActionQueue`` after it mer
 reads the robot's log (actions per tick, episodes, missed ticks). Reports per setting: success rate and
 steps to goal of the finished episodes, the action jump ``|a_t - a_(t-1)|`` at chunk boundaries against
 inside chunks (mean and max), inference latency (median, p95) and the fraction of ticks missed.
+``--async-seconds S`` also runs ``lerobot-cot-policy-server`` and LeRobot's robot client with the robot
+for S seconds and reports the chunk latency over gRPC from their logs: the client's time from capturing
+an observation to receiving its chunk, and the server's inference + serialisation time.
 
     python benchmarks/rtc_rollout.py <maze checkpoint> --out benchmarks/results/rtc_rollout
 """
@@ -86,6 +89,30 @@ def listen_and_roll_out(args: argparse.Namespace) -> None:
         Path(args.listen_out).write_text(json.dumps({"latency_s": latencies, "boundary": boundary}))
 
 
+def listen_to_client(args: argparse.Namespace, client_args: list[str]) -> None:
+    """In the child process: LeRobot's robot client, timing each chunk from its observation's capture."""
+    from lerobot.async_inference import robot_client
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    round_trip: list[float] = []
+    aggregate = robot_client.RobotClient._aggregate_action_queues
+
+    def timed(self, incoming, *a, **kw):
+        if incoming:  # a chunk's first action carries its observation's timestamp (time.time())
+            round_trip.append((time.time() - incoming[0].get_timestamp()) * 1000)
+        return aggregate(self, incoming, *a, **kw)
+
+    robot_client.RobotClient._aggregate_action_queues = timed
+    register_third_party_plugins()
+    sys.argv = ["robot_client", *client_args]
+    try:
+        robot_client.async_client()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        Path(args.listen_out).write_text(json.dumps({"round_trip_ms": round_trip}))
+
+
 def summarise(setting: str, fps: float, robot_log: Path, listened: Path) -> dict:
     records = [json.loads(line) for line in robot_log.read_text().splitlines()]
     actions = [r for r in records if r["event"] == "action"]
@@ -130,6 +157,73 @@ def summarise(setting: str, fps: float, robot_log: Path, listened: Path) -> dict
     }
 
 
+def wait_for_port(port: int, server: subprocess.Popen, timeout: float = 300) -> None:
+    """Return once the server accepts connections on 127.0.0.1:port (LeRobot's client gives up at once)."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise RuntimeError(f"the policy server exited ({server.returncode}) before listening")
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.2)
+    raise TimeoutError(f"the policy server did not listen on port {port} within {timeout} s")
+
+
+def async_latency(checkpoint: Path, seconds: float, fps: float, work: Path, env: dict) -> dict:
+    """Chunk latency of the async policy server and LeRobot's robot client on localhost (from their logs)."""
+    import re
+    import signal
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    bin_dir = Path(sys.executable).parent
+    server_log, client_log, robot_log = (work / f"async_{n}" for n in ("server.log", "client.log", "robot.jsonl"))
+    robot_log.unlink(missing_ok=True)
+    with open(server_log, "w") as s_out, open(client_log, "w") as c_out:
+        server = subprocess.Popen([str(bin_dir / "lerobot-cot-policy-server"), "--host=127.0.0.1", f"--port={port}",
+                                   f"--fps={fps:.0f}"], stdout=s_out, stderr=subprocess.STDOUT, env=env, cwd=work)  # fmt: skip
+        wait_for_port(port, server)
+        heard = work / "async_client.listen.json"
+        heard.unlink(missing_ok=True)
+        client = subprocess.Popen(
+            [sys.executable, __file__, str(checkpoint), "--async-client", f"--listen-out={heard}", "--",
+             f"--server_address=127.0.0.1:{port}",
+             "--robot.type=cot_sim_pointmaze", f"--robot.log_path={robot_log}", f"--robot.fps={fps}",
+             f"--fps={fps:.0f}", "--policy_type=cot", f"--pretrained_name_or_path={checkpoint}",
+             "--actions_per_chunk=8", "--policy_device=cpu"],
+            stdout=c_out, stderr=subprocess.STDOUT, env=env, cwd=work)  # fmt: skip
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and client.poll() is None and not (
+            robot_log.is_file() and '"event": "action"' in robot_log.read_text()
+        ):
+            time.sleep(0.5)
+        time.sleep(seconds)  # actions are flowing: measure this long
+        client.send_signal(signal.SIGINT)
+        client.wait(timeout=60)
+        server.send_signal(signal.SIGINT)
+        server.wait(timeout=60)
+    round_trip = json.loads(heard.read_text())["round_trip_ms"]
+    server_ms = [float(x) for x in re.findall(r"generated \| Total time: ([0-9.]+)ms", server_log.read_text())]
+    records = [json.loads(line) for line in robot_log.read_text().splitlines()]
+    summary = next(r for r in records if r["event"] == "summary")
+    return {
+        "fps": fps,
+        "seconds": seconds,
+        "chunks": len(round_trip),
+        "round_trip_ms_median": float(np.median(round_trip)) if round_trip else None,
+        "round_trip_ms_p95": float(np.percentile(round_trip, 95)) if round_trip else None,
+        "server_ms_median": float(np.median(server_ms)) if server_ms else None,
+        "ticks": summary["ticks"],
+        "missed_ticks": summary["missed_ticks"],
+        "server_exit": server.returncode,
+    }
+
+
 def fmt(v: float | None, spec: str = ".3f") -> str:
     return "–" if v is None else format(v, spec)
 
@@ -161,12 +255,19 @@ def main() -> None:
     p.add_argument("--ticks", type=int, default=2000, help="control ticks per run")
     p.add_argument("--execution-horizon", type=int, default=10, help="RTC's execution_horizon")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--async-seconds", type=float, default=0, help="also measure the async server this long")
     p.add_argument("--work", type=Path, default=Path("outputs/rtc_rollout"))
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--setting", help=argparse.SUPPRESS)  # the child's
     p.add_argument("--robot-log", help=argparse.SUPPRESS)
     p.add_argument("--listen-out", help=argparse.SUPPRESS)
-    a = p.parse_args()
+    p.add_argument("--async-client", action="store_true", help=argparse.SUPPRESS)
+    argv = sys.argv[1:]
+    client_args = argv[argv.index("--") + 1 :] if "--" in argv else []
+    a = p.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    if a.async_client:
+        listen_to_client(a, client_args)
+        return
     if a.setting:
         a.fps = float(a.fps)
         listen_and_roll_out(a)
@@ -189,13 +290,27 @@ def main() -> None:
             rows.append(summarise(setting, fps, log, heard))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
     text = table(rows)
+    measured_async = None
+    if a.async_seconds > 0:
+        fps = float(a.fps.split(",")[0])
+        measured_async = async_latency(a.checkpoint.resolve(), a.async_seconds, fps, a.work.resolve(), env)
+        saved = json.loads((a.checkpoint / "config.json").read_text())
+        measured_async["sampler"] = f"{saved['solver']} {saved['num_inference_steps']}"
+        text += (
+            f"\nAsync (lerobot-cot-policy-server + LeRobot's robot client, localhost, {fps:.0f} fps, "
+            f"{measured_async['seconds']:.0f} s, the checkpoint's {measured_async['sampler']}): "
+            f"{measured_async['chunks']} chunks; observation -> chunk at the client: median "
+            f"{fmt(measured_async['round_trip_ms_median'], '.1f')} ms, p95 {fmt(measured_async['round_trip_ms_p95'], '.1f')} ms; "
+            f"server inference + serialisation median {fmt(measured_async['server_ms_median'], '.1f')} ms; "
+            f"missed ticks {measured_async['missed_ticks']} of {measured_async['ticks']}.\n"
+        )
     print(text)
     if a.out:
         a.out.mkdir(parents=True, exist_ok=True)
         write_json(a.out / "rtc_rollout.json", {
             "command": "python benchmarks/rtc_rollout.py <checkpoint> " + " ".join(sys.argv[2:]),
             "checkpoint": repo_path(a.checkpoint), "ticks": a.ticks, "execution_horizon": a.execution_horizon,
-            "rows": rows})  # fmt: skip
+            "rows": rows, "async": measured_async})  # fmt: skip
         (a.out / "rtc_rollout.md").write_text(text)
 
 

@@ -143,6 +143,13 @@ def test_async_policy_server_serves_the_robot_client(checkpoint):
     )  # fmt: skip
     client = None
     try:
+        deadline = time.monotonic() + 240
+        while server.poll() is None and time.monotonic() < deadline:  # LeRobot's client gives up at once
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        assert server.poll() is None, server.communicate()[0][-3000:]
         client = subprocess.Popen(
             [str(BIN / "python"), "-m", "lerobot.async_inference.robot_client",
              f"--server_address=127.0.0.1:{port}", "--robot.type=cot_sim_pointmaze", f"--robot.log_path={log}",
