@@ -121,6 +121,99 @@ def seed_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _seed_stats(rs: list[dict], solver: str, nfe: int | None) -> tuple[float, float, int] | None:
+    """Mean over seeds, its s.e. (0 for one seed) and the number of seeds of one setting's coverage."""
+    import numpy as np
+
+    vals = [x["avg_max_reward"] for r in rs for x in r["sweep"]["results"]
+            if x["solver"] == solver and x["nfe_setting"] == nfe]  # fmt: skip
+    if not vals:
+        return None
+    return float(np.mean(vals)), (float(np.std(vals, ddof=1) / np.sqrt(len(vals))) if len(vals) > 1 else 0.0), len(vals)
+
+
+def room_table(runs: list[dict]) -> str:
+    """The coupling's room per flow setting: the pair-cost cut its coupling makes (training log, second
+    half), the distinct clusters per coupling problem (a batch, or a pool with coupling_pool), coverage
+    at NFE 1 and 2 (mean ± s.e. over seeds) and the euler 1 -> dopri5 gap."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in runs:
+        if r["method"] != "diffusion":
+            groups.setdefault((r["method"], r["variant"]), []).append(r)
+    lines = ["| coupling | setting | seeds | action pair cost after / before | cut | distinct clusters per coupling "
+             "| euler 1 | euler 2 | midpoint 2 | gap euler 1 → dopri5 |",
+             "| --- | --- | --- | --- | ---: | ---: | --- | --- | --- | --- |"]  # fmt: skip
+
+    def cell(v: tuple[float, float, int] | None) -> str:
+        return "–" if v is None else f"{v[0]:.3f}" + (f" ± {v[1]:.3f}" if v[2] > 1 else "")
+
+    for (method, variant), rs in sorted(groups.items()):
+        stats = [r["coupling_stats"] for r in rs if r["coupling_stats"]]
+        before = sum(s_["action_cost_before"] for s_ in stats) / len(stats) if stats else float("nan")
+        after = sum(s_["action_cost_after"] for s_ in stats) / len(stats) if stats else float("nan")
+        clusters = [s_["clusters"] for s_ in stats if "clusters" in s_]
+        gaps = []
+        for r in rs:
+            res = {(x["solver"], x["nfe_setting"]): x["avg_max_reward"] for x in r["sweep"]["results"]}
+            if ("euler", 1) in res and ("dopri5", None) in res:
+                gaps.append(res[("dopri5", None)] - res[("euler", 1)])
+        import numpy as np
+
+        gap = (f"{np.mean(gaps):+.3f}" + (f" ± {np.std(gaps, ddof=1) / np.sqrt(len(gaps)):.3f}" if len(gaps) > 1 else "")
+               if gaps else "–")  # fmt: skip
+        lines.append(
+            f"| {method} | {variant or 'default'} | {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} "
+            f"| {after:.2f} / {before:.2f} | {100 * (1 - after / before):.1f}% "
+            f"| {(sum(clusters) / len(clusters)) if clusters else float('nan'):.1f} "
+            f"| {cell(_seed_stats(rs, 'euler', 1))} | {cell(_seed_stats(rs, 'euler', 2))} "
+            f"| {cell(_seed_stats(rs, 'midpoint', 2))} | {gap} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_coverage(runs: list[dict], path: Path) -> None:
+    """Coverage vs NFE, one line per (method, variant): euler 1 / 2 / 4 joined, midpoint 2 and dopri5 (at
+    its measured mean NFE) as markers, Diffusion Policy's DDIM 10 / DDPM 100; error bars: s.e. over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        groups.setdefault(r["method"] + (f" {r['variant']}" if r["variant"] else ""), []).append(r)
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for name, rs in sorted(groups.items()):
+        n = len(rs)
+        if rs[0]["method"] == "diffusion":
+            pts = [(s_, k) for s_, k in (("ddim", 10), ("ddpm", 100))]
+            xs = [k for _, k in pts]
+            st = [_seed_stats(rs, s_, k) for s_, k in pts]
+            ax.errorbar(xs, [v[0] for v in st], [v[1] for v in st], marker="s", capsize=3, label=f"{name} ({n})")
+            continue
+        st = [_seed_stats(rs, "euler", k) for k in (1, 2, 4)]
+        line = ax.errorbar([1, 2, 4], [v[0] for v in st], [v[1] for v in st], marker="o", capsize=3,
+                           label=f"{name} ({n} seed{'s' if n > 1 else ''})")  # fmt: skip
+        color = line[0].get_color()
+        mid = _seed_stats(rs, "midpoint", 2)
+        if mid:
+            ax.errorbar([2.1], [mid[0]], [mid[1]], marker="D", mfc="none", color=color, capsize=3)
+        nfe = [x["nfe_per_chunk"] for r in rs for x in r["sweep"]["results"] if x["solver"] == "dopri5"]
+        dop = _seed_stats(rs, "dopri5", None)
+        if dop and nfe:
+            ax.errorbar([float(np.mean(nfe))], [dop[0]], [dop[1]], marker="*", ms=10, color=color, capsize=3)
+    ax.set_xscale("log")
+    ax.set_xlabel("network evaluations per chunk (log; ◇ midpoint 2, ★ dopri5 at its mean NFE)")
+    ax.set_ylabel("average max coverage")
+    ax.set_title("Push-T keypoints, 90 demos, converged budget")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, required=True, help="runs, sweeps and logs (outside the repository)")
@@ -196,7 +289,9 @@ def main() -> None:
         write_json(old, {"command": "python benchmarks/pusht_evidence.py --work <work> --steps "
                          f"{a.steps}", "runs": everything}, indent=1)  # fmt: skip
         (a.out / "converged.md").write_text(seed_table(everything))
-        print(f"wrote {old} and converged.md")
+        (a.out / "room.md").write_text(room_table(everything))
+        plot_coverage(everything, a.out / "coverage_vs_nfe.png")
+        print(f"wrote {old}, converged.md, room.md and coverage_vs_nfe.png")
 
 
 if __name__ == "__main__":
