@@ -29,6 +29,24 @@ def state(seed: int, b: int = 1) -> dict[str, torch.Tensor]:
     return {"observation.state": torch.randn(b, 2, generator=torch.Generator().manual_seed(seed))}
 
 
+def test_our_rtc_config_mirrors_lerobots():
+    """CotConfig.rtc_config is typed with a copy of LeRobot's RTCConfig (importing LeRobot's would load
+    every policy on each plugin import); the copy must keep its fields and defaults."""
+    from lerobot_cot.policy.rtc import CotRTCConfig
+
+    ours = {f.name: f.default for f in dataclasses.fields(CotRTCConfig)}
+    theirs = {f.name: f.default for f in dataclasses.fields(RTCConfig)}
+    assert ours == theirs
+    with pytest.raises(ValueError, match="max_guidance_weight"):
+        CotRTCConfig(max_guidance_weight=0)
+    # what lerobot-rollout assigns is LeRobot's own class; the policy takes it as well as ours
+    policy = rtc_policy()
+    policy.config.rtc_config = CotRTCConfig(execution_horizon=12)
+    policy.init_rtc_processor()
+    assert policy.rtc_enabled and policy.predict_action_chunk(state(0), prev_chunk_left_over=torch.zeros(1, 12, 2),
+                                                              inference_delay=2).shape == (1, 15, 2)  # fmt: skip
+
+
 def test_lerobot_rtc_engine_accepts_the_policy():
     policy = rtc_policy()
     assert supports_rtc_inference(policy)

@@ -16,12 +16,11 @@ from lerobot.optim.schedulers import (
     CosineAnnealingWithWarmupSchedulerConfig,
     LRSchedulerConfig,
 )
-from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import OBS_STATE
 
 from lerobot_cot.core.coupling import BLOCK_SCALINGS, COUPLINGS, GAMMA_RULES
 from lerobot_cot.core.solvers import SOLVERS, check_solver
-from lerobot_cot.policy.rtc import check_rtc_config
+from lerobot_cot.policy.rtc import CotRTCConfig, check_rtc_config
 
 _POSITIVE_INTS = (
     "n_obs_steps",
@@ -155,7 +154,7 @@ class CotConfig(PreTrainedConfig):
         compile_unet: Run the U-Net through ``torch.compile`` when sampling (compiled on the first chunk,
             which then takes seconds to minutes; later chunks are faster, see benchmarks/README.md).
             Training is not compiled, nor is ``solver="adaflow"`` (its feature hook needs the eager U-Net).
-        rtc_config: Real-Time Chunking settings (LeRobot's ``RTCConfig``), or None for none.
+        rtc_config: Real-Time Chunking settings (the fields of LeRobot's ``RTCConfig``), or None for none.
             ``lerobot-rollout --inference.type=rtc`` sets it from ``--inference.rtc.*``. Needs solver
             euler or midpoint; ``execution_horizon`` at most ``horizon - n_obs_steps + 1``. The guidance
             weight is capped at ``1 / (1 - t)`` per evaluation (see ``lerobot_cot.policy.rtc``).
@@ -236,7 +235,7 @@ class CotConfig(PreTrainedConfig):
     ode_max_nfe: int = 1000
     clip_actions: bool = True
     compile_unet: bool = False
-    rtc_config: RTCConfig | None = None
+    rtc_config: CotRTCConfig | None = None
 
     # Training
     do_mask_loss_for_padding: bool = False

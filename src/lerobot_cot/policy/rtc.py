@@ -31,10 +31,38 @@ guidance), and so is ``rk4`` (its last evaluation is at t = 1, where ``1 / (1 - 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import torch
+from lerobot.configs import RTCAttentionSchedule
 from torch import Tensor
+
+
+@dataclass
+class CotRTCConfig:
+    """The fields of LeRobot's ``RTCConfig`` (``lerobot.policies.rtc.configuration_rtc``), for
+    ``CotConfig.rtc_config``.
+
+    Declared here because importing LeRobot's class loads the whole ``lerobot.policies`` package (every
+    policy, diffusers, SciPy: 2-3 s) on each plugin import, for every LeRobot command. The policy reads
+    only these fields, so LeRobot's own ``RTCConfig`` (which ``lerobot-rollout`` assigns) works the same;
+    tests/test_rtc.py checks that the fields and defaults match LeRobot's.
+    """
+
+    enabled: bool = True
+    prefix_attention_schedule: RTCAttentionSchedule = RTCAttentionSchedule.LINEAR
+    max_guidance_weight: float = 10.0
+    execution_horizon: int = 10
+    debug: bool = False
+    debug_maxlen: int = 100
+
+    def __post_init__(self) -> None:
+        if not self.max_guidance_weight > 0:
+            raise ValueError(f"rtc max_guidance_weight must be > 0, got {self.max_guidance_weight}")
+        if self.debug_maxlen <= 0:
+            raise ValueError(f"rtc debug_maxlen must be > 0, got {self.debug_maxlen}")
+
 
 RTC_SOLVERS = ("euler", "midpoint")  # every evaluation at t < 1, so the guided field is defined
 
