@@ -18,6 +18,7 @@ an observation to receiving its chunk, and the server's inference + serialisatio
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -71,6 +72,14 @@ def listen_and_roll_out(args: argparse.Namespace) -> None:
             merged["fresh"] = False
         return out
 
+    if os.environ.get("COT_BENCH_REPEAT_FRAME") == "1":  # ablation: no kept history in direct calls
+        window = CotPolicy._observation_window
+
+        def repeated(self, batch):
+            self.reset()
+            return window(self, batch)
+
+        CotPolicy._observation_window = repeated
     CotPolicy.predict_action_chunk = timed_chunk
     CotPolicy.select_action = marked_select
     ActionQueue.merge, ActionQueue.get = marked_merge, marked_get
@@ -94,23 +103,20 @@ def listen_to_client(args: argparse.Namespace, client_args: list[str]) -> None:
     from lerobot.async_inference import robot_client
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    round_trip: list[float] = []
     aggregate = robot_client.RobotClient._aggregate_action_queues
+    out = open(args.listen_out, "a")  # noqa: SIM115 (one line per chunk: survives a killed client)
 
     def timed(self, incoming, *a, **kw):
         if incoming:  # a chunk's first action carries its observation's timestamp (time.time())
-            round_trip.append((time.time() - incoming[0].get_timestamp()) * 1000)
+            out.write(f"{(time.time() - incoming[0].get_timestamp()) * 1000}\n")
+            out.flush()
         return aggregate(self, incoming, *a, **kw)
 
     robot_client.RobotClient._aggregate_action_queues = timed
     register_third_party_plugins()
     sys.argv = ["robot_client", *client_args]
-    try:
+    with contextlib.suppress(KeyboardInterrupt):
         robot_client.async_client()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        Path(args.listen_out).write_text(json.dumps({"round_trip_ms": round_trip}))
 
 
 def summarise(setting: str, fps: float, robot_log: Path, listened: Path) -> dict:
@@ -204,13 +210,21 @@ def async_latency(checkpoint: Path, seconds: float, fps: float, work: Path, env:
             time.sleep(0.5)
         time.sleep(seconds)  # actions are flowing: measure this long
         client.send_signal(signal.SIGINT)
-        client.wait(timeout=60)
+        try:
+            client.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # LeRobot's client does not always stop on SIGINT
+            client.kill()
+            client.wait()
         server.send_signal(signal.SIGINT)
         server.wait(timeout=60)
-    round_trip = json.loads(heard.read_text())["round_trip_ms"]
+    round_trip = [float(x) for x in heard.read_text().split()] if heard.is_file() else []
     server_ms = [float(x) for x in re.findall(r"generated \| Total time: ([0-9.]+)ms", server_log.read_text())]
     records = [json.loads(line) for line in robot_log.read_text().splitlines()]
-    summary = next(r for r in records if r["event"] == "summary")
+    # a killed client writes no summary: count from the actions and episodes logged
+    summary = next((r for r in records if r["event"] == "summary"), None) or {
+        "ticks": max((r["tick"] for r in records if r["event"] == "action"), default=0),
+        "missed_ticks": sum(r["missed_ticks"] for r in records if r["event"] == "episode"),
+    }
     return {
         "fps": fps,
         "seconds": seconds,
@@ -221,6 +235,7 @@ def async_latency(checkpoint: Path, seconds: float, fps: float, work: Path, env:
         "ticks": summary["ticks"],
         "missed_ticks": summary["missed_ticks"],
         "server_exit": server.returncode,
+        "client_exit": client.returncode,
     }
 
 
@@ -255,6 +270,7 @@ def main() -> None:
     p.add_argument("--ticks", type=int, default=2000, help="control ticks per run")
     p.add_argument("--execution-horizon", type=int, default=10, help="RTC's execution_horizon")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--reuse", action="store_true", help="summarise settings whose logs are already in --work")
     p.add_argument("--async-seconds", type=float, default=0, help="also measure the async server this long")
     p.add_argument("--work", type=Path, default=Path("outputs/rtc_rollout"))
     p.add_argument("--out", type=Path, default=None)
@@ -279,6 +295,9 @@ def main() -> None:
         for setting in a.settings.split(","):
             stem = a.work / f"{setting.replace(':', '_')}_{fps:.0f}fps"
             log, heard = stem.with_suffix(".robot.jsonl"), stem.with_suffix(".listen.json")
+            if a.reuse and heard.is_file() and log.is_file():
+                rows.append(summarise(setting, fps, log, heard))
+                continue
             log.unlink(missing_ok=True)
             cmd = [sys.executable, __file__, str(a.checkpoint), f"--setting={setting}", f"--fps={fps}",
                    f"--ticks={a.ticks}", f"--execution-horizon={a.execution_horizon}", f"--robot-log={log}",
