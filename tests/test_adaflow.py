@@ -410,6 +410,9 @@ def test_lerobot_train_with_policy_path_trains_only_the_head_and_eval_uses_it(tm
         env,
     )  # fmt: skip
     assert "'solver': 'adaflow'" in out and "'adaflow': True" in out
+    # lerobot-eval has no NFE field: the policy logs the measured mean once, at exit
+    m = re.search(r"COT: measured mean NFE per chunk ([0-9.]+) over (\d+) chunks \(solver=adaflow, at most 2\)", out)
+    assert m and 1.0 <= float(m.group(1)) <= 2.0 and int(m.group(2)) > 0, out[-3000:]
     assert re.search(r"Overall Aggregated Metrics:\s*\n.*?'avg_max_reward': ([0-9.e-]+)", out), out[-3000:]
 
 

@@ -6,8 +6,10 @@ softmax) per camera and ``DiffusionConditionalUnet1d`` (1-D U-Net with FiLM) as 
 ``v(t, x | o)``. The policy class is thin; :class:`CotModel` holds the network.
 """
 
+import atexit
 import copy
 import functools
+import logging
 import os
 import tempfile
 import warnings
@@ -200,6 +202,7 @@ class CotPolicy(PreTrainedPolicy):
         # coupling_pool > 1: the batches being pooled (not a buffer: never checkpointed, see core/pool.py)
         self._coupling_pool = CouplingPool(config.coupling_pool) if config.coupling_pool > 1 else None
         self.last_nfe: int | float | None = None
+        self._nfe_total: list | None = None  # [sum, chunks] of a variable-NFE solver (see mean_nfe)
         loading = kwargs.get("_loading_pretrained", False) or bool(config.pretrained_path)
         if config.adaflow and dataset_meta is not None and not loading:
             raise ValueError(
@@ -545,6 +548,8 @@ class CotPolicy(PreTrainedPolicy):
                 return PrefixGuidance(rtc, velocity, prefix, inference_delay or 0, start, execution_horizon)
 
         actions, self.last_nfe = model.sample(model.encode(batch), noise=noise, guidance=guidance)
+        if self.config.solver in VARIABLE_NFE_SOLVERS:
+            self._note_nfe(float(self.last_nfe))
         n = most if self.rtc_enabled else self.config.n_action_steps
         return actions[:, start : start + n]
 
@@ -559,6 +564,28 @@ class CotPolicy(PreTrainedPolicy):
             actions = self.predict_action_chunk(history, noise=noise)[:, : self.config.n_action_steps]
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
+
+    def _note_nfe(self, nfe: float) -> None:
+        """Keep the running mean NFE of a variable-NFE solver; lerobot-eval cannot report it, so the
+        process logs it once at exit (``COT: measured mean NFE per chunk ...``)."""
+        if self._nfe_total is None:
+            self._nfe_total = [0.0, 0]
+            atexit.register(self._log_mean_nfe)
+        self._nfe_total[0] += nfe
+        self._nfe_total[1] += 1
+
+    @property
+    def mean_nfe(self) -> float | None:
+        """Mean network evaluations per chunk over every chunk sampled so far (adaflow / dopri5 only)."""
+        return self._nfe_total[0] / self._nfe_total[1] if self._nfe_total and self._nfe_total[1] else None
+
+    def _log_mean_nfe(self) -> None:
+        if self.mean_nfe is not None:
+            logging.getLogger(__name__).info(
+                "COT: measured mean NFE per chunk %.3f over %d chunks (solver=%s, at most %s)",
+                self.mean_nfe, self._nfe_total[1], self.config.solver,
+                self.config.num_inference_steps if self.config.solver == "adaflow" else self.config.ode_max_nfe,
+            )  # fmt: skip
 
     def _check_frame(self, batch: dict[str, Tensor]) -> None:
         for key in self._obs_keys():
@@ -586,6 +613,8 @@ class CotPolicy(PreTrainedPolicy):
             self._queues = populate_queues(self._queues, frame)
         return {k: torch.stack(list(self._queues[k]), dim=1) for k in keys}
 
+
+VARIABLE_NFE_SOLVERS = ("adaflow", "dopri5")
 
 CARD_TAGS = ("cot", "flow-matching", "optimal-transport")
 
