@@ -187,14 +187,16 @@ def plot_coverage(runs: list[dict], path: Path) -> None:
     for name, rs in sorted(groups.items()):
         n = len(rs)
         if rs[0]["method"] == "diffusion":
-            pts = [(s_, k) for s_, k in (("ddim", 10), ("ddpm", 100))]
-            xs = [k for _, k in pts]
-            st = [_seed_stats(rs, s_, k) for s_, k in pts]
-            ax.errorbar(xs, [v[0] for v in st], [v[1] for v in st], marker="s", capsize=3, label=f"{name} ({n})")
+            dp = [(k, v) for s_, k in (("ddim", 10), ("ddpm", 100)) if (v := _seed_stats(rs, s_, k))]
+            if dp:
+                ax.errorbar([k for k, _ in dp], [v[0] for _, v in dp], [v[1] for _, v in dp], marker="s",
+                            capsize=3, label=f"{name} ({n})")  # fmt: skip
             continue
-        st = [_seed_stats(rs, "euler", k) for k in (1, 2, 4)]
-        line = ax.errorbar([1, 2, 4], [v[0] for v in st], [v[1] for v in st], marker="o", capsize=3,
-                           label=f"{name} ({n} seed{'s' if n > 1 else ''})")  # fmt: skip
+        pts = [(k, v) for k in (1, 2, 4) if (v := _seed_stats(rs, "euler", k))]
+        if not pts:
+            continue
+        line = ax.errorbar([k for k, _ in pts], [v[0] for _, v in pts], [v[1] for _, v in pts], marker="o",
+                           capsize=3, label=f"{name} ({n} seed{'s' if n > 1 else ''})")  # fmt: skip
         color = line[0].get_color()
         mid = _seed_stats(rs, "midpoint", 2)
         if mid:
