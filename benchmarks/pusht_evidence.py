@@ -164,7 +164,7 @@ def room_table(runs: list[dict]) -> str:
         lines.append(
             f"| {method} | {variant or 'default'} | {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} "
             f"| {after:.2f} / {before:.2f} | {100 * (1 - after / before):.1f}% "
-            f"| {(sum(clusters) / len(clusters)) if clusters else float('nan'):.1f} "
+            f"| {f'{sum(clusters) / len(clusters):.1f}' if clusters else '–'} "
             f"| {cell(_seed_stats(rs, 'euler', 1))} | {cell(_seed_stats(rs, 'euler', 2))} "
             f"| {cell(_seed_stats(rs, 'midpoint', 2))} | {gap} |"
         )
