@@ -117,3 +117,12 @@ def test_pusht_evidence_quick_trains_sweeps_and_skips_finished_work(tmp_path):
     _, out = run(*args, timeout=900)  # everything is on disk: nothing retrains or re-sweeps
     assert {p.name: p.stat().st_mtime for p in (tmp_path / "work" / "logs").iterdir()} == logs
     assert "trained independent_s1 (3 steps)" in out
+
+
+def test_rtc_guidance_random_reproduces_the_prefix(tmp_path):
+    """The guidance check on a random tiny policy: the capped weight reproduces the frozen actions."""
+    run("rtc_guidance.py", "--random", "--trials", "2", "--out", str(tmp_path))
+    rows = {r["solver"] + str(r["nfe"]): r for r in json.loads((tmp_path / "rtc_guidance_random.json").read_text())["rows"]}
+    assert set(rows) == {"euler1", "midpoint2", "euler4"}
+    for r in rows.values():
+        assert r["max_err_ours"] < 1e-5 < r["max_err_none"]
