@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from common import repo_path, write_json
-from pusht_cpu import _run
+from pusht_cpu import _run, logged_bar
 
 from lerobot_cot.eval.settings import load_results
 
@@ -38,17 +38,6 @@ TASKS = {
     "pusht": ("datasets/pusht_cchi_90", "local/pusht_cchi_90", "train", 64),
     "maze": ("maze/demos", "local/pointmaze_two_routes", "maze/train", 64),
 }
-
-
-def bar_rate(log: Path) -> tuple[int, float] | None:
-    """(steps, seconds) of the last finished tqdm training bar in a log."""
-    if not log.is_file():
-        return None
-    found = re.findall(r"\| (\d+)/\1 \[(?:(\d+):)?(\d+):(\d+)<", log.read_text(errors="replace"))
-    if not found:
-        return None
-    n, h, m, s = found[-1]
-    return int(n), int(h or 0) * 3600 + int(m) * 60 + int(s)
 
 
 def run_one(task: str, run: str, work: Path, epochs: int, threads: int) -> dict:
@@ -89,7 +78,7 @@ def run_one(task: str, run: str, work: Path, epochs: int, threads: int) -> dict:
                   "--batch-size=50"], work / "logs" / f"adaflow_eval_{name}.log", threads)  # fmt: skip
         rows = load_results(ev / "maze_eval.json")["checkpoints"][0]["results"]
         flow_log = work / "maze" / "logs" / f"train_{run}.log"
-    head_rate, flow_rate = bar_rate(log), bar_rate(flow_log)
+    head_rate, flow_rate = logged_bar(log), logged_bar(flow_log)
     result = {
         "task": task, "run": run, "epochs": epochs, "frames": frames, "batch_size": batch, "steps": steps,
         "flow_checkpoint": repo_path(flow), "head_checkpoint": repo_path(head),

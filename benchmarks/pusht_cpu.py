@@ -46,17 +46,23 @@ def _run(cmd: list[str], log: Path, threads: int) -> float:
     return time.perf_counter() - t0
 
 
-def _logged_train_seconds(log: Path) -> float:
-    """Training wall time from the tqdm bar of an earlier run's log (NaN if absent)."""
+def logged_bar(log: Path) -> tuple[int, float] | None:
+    """(steps, seconds) of the last finished tqdm training bar in a log, None if there is none."""
     import re
 
     if not log.is_file():
-        return float("nan")
+        return None
     found = re.findall(r"\| (\d+)/\1 \[(?:(\d+):)?(\d+):(\d+)<", log.read_text(errors="replace"))
     if not found:
-        return float("nan")
-    _, h, m, sec = found[-1]
-    return int(h or 0) * 3600 + int(m) * 60 + int(sec)
+        return None
+    n, h, m, sec = found[-1]
+    return int(n), int(h or 0) * 3600 + int(m) * 60 + int(sec)
+
+
+def _logged_train_seconds(log: Path) -> float:
+    """Training wall time from the tqdm bar of an earlier run's log (NaN if absent)."""
+    bar = logged_bar(log)
+    return float("nan") if bar is None else bar[1]
 
 
 def train_job(name: str, method: str, a: argparse.Namespace, extra: list[str]) -> dict:

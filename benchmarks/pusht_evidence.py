@@ -136,6 +136,8 @@ def room_table(runs: list[dict]) -> str:
     """The coupling's room per flow setting: the pair-cost cut its coupling makes (training log, second
     half), the distinct clusters per coupling problem (a batch, or a pool with coupling_pool), coverage
     at NFE 1 and 2 (mean ± s.e. over seeds) and the euler 1 -> dopri5 gap."""
+    import numpy as np
+
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in runs:
         if r["method"] != "diffusion":
@@ -157,8 +159,6 @@ def room_table(runs: list[dict]) -> str:
             res = {(x["solver"], x["nfe_setting"]): x["avg_max_reward"] for x in r["sweep"]["results"]}
             if ("euler", 1) in res and ("dopri5", None) in res:
                 gaps.append(res[("dopri5", None)] - res[("euler", 1)])
-        import numpy as np
-
         gap = (f"{np.mean(gaps):+.3f}" + (f" ± {np.std(gaps, ddof=1) / np.sqrt(len(gaps)):.3f}" if len(gaps) > 1 else "")
                if gaps else "–")  # fmt: skip
         lines.append(

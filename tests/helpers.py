@@ -90,6 +90,21 @@ def training_batches(meta, config: CotConfig, batch_size: int = 16, seed: int = 
             yield pre(b)
 
 
+def train_steps(policy, batches, steps: int, lr: float) -> list[tuple[float, dict]]:
+    """``steps`` optimiser steps of ``policy`` (Adam on ``get_optim_params()``, then ``update()``, as
+    lerobot-train does) on the next items of ``batches``; returns each step's (loss, info)."""
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=lr)
+    history = []
+    for _ in range(steps):
+        loss, info = policy(next(batches))
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        policy.update()
+        history.append((loss.item(), info))
+    return history
+
+
 # ---- subprocess runs of LeRobot's command-line tools ------------------------------------------
 
 BIN = Path(sys.executable).parent

@@ -2,6 +2,7 @@
 checkpoints, its NFE accounting, and training it through lerobot-train with --policy.path."""
 
 import json
+import math
 import re
 import sys
 
@@ -20,6 +21,7 @@ from helpers import (
     random_batch,
     run,
     tiny_config,
+    train_steps,
     training_batches,
 )
 from lerobot_cot.core.adaflow import adaflow_step_size, adaptive_euler, variance_nll
@@ -143,14 +145,8 @@ def _load(path, *overrides: str, **kwargs) -> CotPolicy:
 
 def _train_head(policy: CotPolicy, cfg, steps: int = 3, lr: float = 1e-2) -> None:
     policy.train()
-    opt = torch.optim.Adam(policy.get_optim_params(), lr=lr)
-    for i in range(steps):
-        loss, info = policy(random_batch(cfg, seed=100 + i))
-        assert torch.isfinite(loss) and set(info) == {"sigma", "flow_err"}
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        policy.update()
+    history = train_steps(policy, (random_batch(cfg, seed=100 + i) for i in range(steps)), steps, lr)
+    assert all(math.isfinite(loss) and set(info) == {"sigma", "flow_err"} for loss, info in history)
     policy.eval()
 
 
@@ -325,13 +321,7 @@ def test_works_on_ot_and_cot_checkpoints(tiny_state_ds, tmp_path, coupling):
     cfg = config_for(tiny_state_ds, coupling=coupling, coupler_cache_dir=cache)
     policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
     batches = training_batches(tiny_state_ds, cfg, batch_size=8)
-    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
-    for _ in range(2):
-        loss, _ = policy(next(batches))
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        policy.update()
+    train_steps(policy, batches, steps=2, lr=1e-3)
     policy.save_pretrained(tmp_path / "ck")
     ada = _load(tmp_path / "ck", *ADAFLOW, dataset_meta=tiny_state_ds)  # as lerobot-train --policy.path
     if coupling == "cot":
@@ -339,14 +329,8 @@ def test_works_on_ot_and_cot_checkpoints(tiny_state_ds, tmp_path, coupling):
         assert ada.coupler.fingerprint_hex == policy.coupler.fingerprint_hex
     flow = {k: v.clone() for k, v in ada.state_dict().items() if not k.startswith("variance_head.")}
     ada.train()
-    opt = torch.optim.Adam(ada.get_optim_params(), lr=1e-2)
-    for _ in range(2):
-        loss, info = ada(next(batches))
-        assert "gamma" not in info  # no coupling statistics: the head's pairs are independent
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        ada.update()
+    history = train_steps(ada, batches, steps=2, lr=1e-2)
+    assert all("gamma" not in info for _, info in history)  # no coupling statistics: independent pairs
     ada.eval()
     assert all(torch.equal(v, flow[k]) for k, v in ada.state_dict().items() if k in flow)
     actions = ada.predict_action_chunk(next(batches))
@@ -366,6 +350,17 @@ def _train_cmd(tmp, fast: bool, ds: str, repo: str, out: str, *extra: str) -> li
         "--policy.device=cpu", "--wandb.enable=false", "--steps=4", "--batch_size=8", "--save_freq=4",
         "--log_freq=1", "--num_workers=0", f"--output_dir={tmp / out}", *extra,
     ]  # fmt: skip
+
+
+def _flow_then_head(tmp, fast: bool, repo: str, coupling: str) -> dict[str, str]:
+    """Train a tiny flow on ``tmp/ds``, then its head from ``--policy.path``, checked; returns the env."""
+    env = offline_env(tmp)
+    run(_train_cmd(tmp, fast, "ds", repo, "cfm", "--policy.type=cot", f"--policy.coupling={coupling}", *TINY), env)
+    cfm = tmp / "cfm" / "checkpoints" / "last" / "pretrained_model"
+    log = run(_train_cmd(tmp, fast, "ds", repo, "ada", f"--policy.path={cfm}", "--policy.adaflow=true",
+                         "--policy.solver=adaflow"), env)  # fmt: skip
+    _check_head_run(tmp, "ada", log)
+    return env
 
 
 def _check_head_run(tmp, out: str, log: str) -> None:
@@ -392,13 +387,7 @@ def test_lerobot_train_with_policy_path_trains_only_the_head_and_eval_uses_it(tm
     make_tiny_dataset(
         tmp_path / "ds", repo_id="local/ada_pusht", image_hw=(96, 96), n_episodes=3, episode_len=20
     )
-    env = offline_env(tmp_path)
-    run(_train_cmd(tmp_path, False, "ds", "local/ada_pusht", "cfm", "--policy.type=cot",
-                   "--policy.coupling=cot", *TINY), env)  # fmt: skip
-    cfm = tmp_path / "cfm" / "checkpoints" / "last" / "pretrained_model"
-    log = run(_train_cmd(tmp_path, False, "ds", "local/ada_pusht", "ada", f"--policy.path={cfm}",
-                         "--policy.adaflow=true", "--policy.solver=adaflow"), env)  # fmt: skip
-    _check_head_run(tmp_path, "ada", log)
+    env = _flow_then_head(tmp_path, False, "local/ada_pusht", "cot")
     ada = tmp_path / "ada" / "checkpoints" / "last" / "pretrained_model"
     out = run(
         [
@@ -420,10 +409,4 @@ def test_lerobot_train_with_policy_path_trains_only_the_head_and_eval_uses_it(tm
 @pytest.mark.e2e
 def test_fast_trainer_takes_the_same_arguments(tmp_path):
     make_tiny_dataset(tmp_path / "ds", repo_id="local/ada_kp", image_hw=None, env_state=True, n_episodes=3)
-    env = offline_env(tmp_path)
-    run(_train_cmd(tmp_path, True, "ds", "local/ada_kp", "cfm", "--policy.type=cot",
-                   "--policy.coupling=independent", *TINY), env)  # fmt: skip
-    cfm = tmp_path / "cfm" / "checkpoints" / "last" / "pretrained_model"
-    log = run(_train_cmd(tmp_path, True, "ds", "local/ada_kp", "ada", f"--policy.path={cfm}",
-                         "--policy.adaflow=true", "--policy.solver=adaflow"), env)  # fmt: skip
-    _check_head_run(tmp_path, "ada", log)
+    _flow_then_head(tmp_path, True, "local/ada_kp", "independent")

@@ -5,7 +5,7 @@ import itertools
 import pytest
 import torch
 
-from helpers import config_for, random_batch, tiny_config, training_batches
+from helpers import config_for, random_batch, tiny_config, train_steps, training_batches
 from lerobot_cot.core.condition_coupler import CouplerFileError
 from lerobot_cot.policy import coupler_data
 from lerobot_cot.policy.modeling_cot import CotPolicy, ema_decay
@@ -100,14 +100,7 @@ def test_save_load_round_trip(tiny_image_ds, cache, tmp_path):
     cfg = config_for(tiny_image_ds, coupler_cache_dir=cache)
     policy = CotPolicy(cfg, dataset_meta=tiny_image_ds)
     # Make the EMA differ from the trained weights so both are checked.
-    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-2)
-    batches = training_batches(tiny_image_ds, cfg, batch_size=8)
-    for _ in range(3):
-        loss, _ = policy(next(batches))
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        policy.update()
+    train_steps(policy, training_batches(tiny_image_ds, cfg, batch_size=8), steps=3, lr=1e-2)
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = CotPolicy.from_pretrained(tmp_path / "ckpt")
     sd, sd2 = policy.state_dict(), loaded.state_dict()
@@ -129,16 +122,8 @@ def test_training_loss_goes_down(tiny_state_ds, cache):
     torch.manual_seed(0)
     cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, down_dims=(32, 64), time_embed_dim=32)
     policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
-    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
-    batches = training_batches(tiny_state_ds, cfg, batch_size=32)
-    losses = []
-    for _ in range(150):
-        loss, _ = policy(next(batches))
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        policy.update()
-        losses.append(loss.item())
+    history = train_steps(policy, training_batches(tiny_state_ds, cfg, batch_size=32), steps=150, lr=1e-3)
+    losses = [loss for loss, _ in history]
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
     assert last < 0.6 * first, (first, last)
 

@@ -32,9 +32,18 @@ def variance_nll(v: Tensor, x0: Tensor, x1: Tensor, log_sigma: Tensor, reduction
     optimum ``sigma^2`` is the expected ``err`` given the head's input. ``reduction``: ``"none"`` gives (B,),
     ``"mean"`` their mean.
     """
+    return nll_of_error(flow_error(v, x0, x1), log_sigma, reduction)
+
+
+def flow_error(v: Tensor, x0: Tensor, x1: Tensor) -> Tensor:
+    """``sum (x1 - x0 - v)^2`` over each sample's chunk, (B,), with ``v`` detached."""
+    return (x1 - x0 - v.detach()).pow(2).flatten(1).sum(1)
+
+
+def nll_of_error(err: Tensor, log_sigma: Tensor, reduction: str = "mean") -> Tensor:
+    """:func:`variance_nll` from an already computed :func:`flow_error`."""
     if reduction not in ("none", "mean"):
         raise ValueError(f"reduction must be 'none' or 'mean', got {reduction!r}.")
-    err = (x1 - x0 - v.detach()).pow(2).flatten(1).sum(1)
     # exp(-2 log sigma) rather than 1 / sigma^2: one op, no division of tiny numbers
     per_sample = 0.5 * err * torch.exp(-2.0 * log_sigma) + log_sigma
     return per_sample if reduction == "none" else per_sample.mean()

@@ -2,8 +2,7 @@
 
 LeRobot's server (``lerobot.async_inference.policy_server``) refuses every policy type outside its
 hard-coded ``SUPPORTED_POLICIES`` and never runs plugin discovery. This command runs plugin discovery,
-adds every registered plugin policy type to that list in place (LeRobot's module reads the same list
-object), and serves LeRobot's own ``PolicyServer`` with the same flags (``--host``, ``--port``,
+adds ``cot`` to that list in place (LeRobot's module reads the same list object), and serves LeRobot's own ``PolicyServer`` with the same flags (``--host``, ``--port``,
 ``--fps``, ``--inference_latency``, ``--obs_queue_timeout``); LeRobot's code is not edited. It also
 clears the policy's observation history when a new client says it is ready, so one client's last
 frames never become the next one's history. Robots connect with LeRobot's client unchanged::
@@ -31,8 +30,7 @@ PROG = "lerobot-cot-policy-server"
 
 
 def accept_plugin_policies() -> list[str]:
-    """Run LeRobot's plugin discovery and add the plugin policy types to the server's list; returns it."""
-    from lerobot.configs.policies import PreTrainedConfig
+    """Run LeRobot's plugin discovery and add ``cot`` to the server's policy list; returns the list."""
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()
@@ -40,9 +38,8 @@ def accept_plugin_policies() -> list[str]:
 
     import lerobot_cot  # noqa: F401  (registers cot even when discovery is switched off)
 
-    for name in PreTrainedConfig.get_known_choices():
-        if name == "cot" and name not in constants.SUPPORTED_POLICIES:
-            constants.SUPPORTED_POLICIES.append(name)
+    if "cot" not in constants.SUPPORTED_POLICIES:
+        constants.SUPPORTED_POLICIES.append("cot")  # in place: policy_server reads this same list
     return constants.SUPPORTED_POLICIES
 
 

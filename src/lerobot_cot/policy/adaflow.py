@@ -19,7 +19,7 @@ import torch
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
-from lerobot_cot.core.adaflow import adaptive_euler, variance_nll
+from lerobot_cot.core.adaflow import adaptive_euler, flow_error, nll_of_error
 from lerobot_cot.core.flow import interpolate, sample_time
 
 if TYPE_CHECKING:
@@ -110,19 +110,15 @@ def adaflow_forward(
         x0 = torch.randn_like(x1)
         t = sample_time(x1.shape[0], x1.device)
         v, feats = velocity_and_features(model, t, interpolate(x0, x1, t), global_cond)
+        err = flow_error(v, x0, x1)  # once: the loss and the log line share it
     log_sigma = head(feats)
-    loss = variance_nll(v, x0, x1, log_sigma, reduction=reduction)
+    loss = nll_of_error(err, log_sigma, reduction=reduction)
     if not bool(torch.isfinite(loss).all()):
         raise FloatingPointError(
             f"the variance head's loss became non-finite at head update {int(head.num_updates)}; lower "
             "optimizer_lr. No checkpoint is written from a non-finite loss."
         )
-    with torch.no_grad():
-        err = (x1 - x0 - v).pow(2).flatten(1).sum(1)
-        info: dict[str, Any] = {
-            "sigma": float(log_sigma.exp().mean()),
-            "flow_err": float(err.mean()),
-        }
+    info: dict[str, Any] = {"sigma": float(log_sigma.detach().exp().mean()), "flow_err": float(err.mean())}
     return loss, info
 
 

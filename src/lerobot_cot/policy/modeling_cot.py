@@ -6,13 +6,13 @@ softmax) per camera and ``DiffusionConditionalUnet1d`` (1-D U-Net with FiLM) as 
 ``v(t, x | o)``. The policy class is thin; :class:`CotModel` holds the network.
 """
 
-import atexit
 import copy
 import functools
 import logging
 import os
 import tempfile
 import warnings
+import weakref
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -566,11 +566,14 @@ class CotPolicy(PreTrainedPolicy):
         return self._queues[ACTION].popleft()
 
     def _note_nfe(self, nfe: float) -> None:
-        """Keep the running mean NFE of a variable-NFE solver; lerobot-eval cannot report it, so the
-        process logs it once at exit (``COT: measured mean NFE per chunk ...``)."""
+        """Keep the running mean NFE of a variable-NFE solver; lerobot-eval cannot report it, so it is
+        logged once, when the policy is freed or the process exits (``COT: measured mean NFE ...``)."""
         if self._nfe_total is None:
             self._nfe_total = [0.0, 0]
-            atexit.register(self._log_mean_nfe)
+            # finalize, not atexit: runs when the policy is freed or at exit, and keeps no reference to it,
+            # so a sweep that loads many checkpoints does not keep them all alive
+            cap = self.config.num_inference_steps if self.config.solver == "adaflow" else self.config.ode_max_nfe
+            weakref.finalize(self, _log_mean_nfe, self._nfe_total, self.config.solver, cap)
         self._nfe_total[0] += nfe
         self._nfe_total[1] += 1
 
@@ -578,14 +581,6 @@ class CotPolicy(PreTrainedPolicy):
     def mean_nfe(self) -> float | None:
         """Mean network evaluations per chunk over every chunk sampled so far (adaflow / dopri5 only)."""
         return self._nfe_total[0] / self._nfe_total[1] if self._nfe_total and self._nfe_total[1] else None
-
-    def _log_mean_nfe(self) -> None:
-        if self.mean_nfe is not None:
-            logging.getLogger(__name__).info(
-                "COT: measured mean NFE per chunk %.3f over %d chunks (solver=%s, at most %s)",
-                self.mean_nfe, self._nfe_total[1], self.config.solver,
-                self.config.num_inference_steps if self.config.solver == "adaflow" else self.config.ode_max_nfe,
-            )  # fmt: skip
 
     def _check_frame(self, batch: dict[str, Tensor]) -> None:
         for key in self._obs_keys():
@@ -615,6 +610,16 @@ class CotPolicy(PreTrainedPolicy):
 
 
 VARIABLE_NFE_SOLVERS = ("adaflow", "dopri5")
+
+
+def _log_mean_nfe(total: list, solver: str, cap: int) -> None:
+    """The measured mean NFE per chunk of a variable-NFE solver (lerobot-eval has no field for it)."""
+    if total[1]:
+        logging.getLogger(__name__).info(
+            "COT: measured mean NFE per chunk %.3f over %d chunks (solver=%s, at most %s)",
+            total[0] / total[1], total[1], solver, cap,
+        )
+
 
 CARD_TAGS = ("cot", "flow-matching", "optimal-transport")
 

@@ -131,12 +131,10 @@ class PrefixGuidance:
         self.delay = int(inference_delay)
         self.start = start
         self.execution_horizon = execution_horizon or rtc_config.execution_horizon
-        self.weights: list[float] = []  # the weight used at each evaluation (for tests and logs)
 
     def __call__(self, t: Tensor, x: Tensor) -> Tensor:
         tau = float(t.reshape(-1)[0])  # fixed-step solvers evaluate the whole batch at one time
         weight = guidance_weight(tau, self.max_guidance_weight)
-        self.weights.append(weight)
         v_holder: list[Tensor] = []
 
         def pi_velocity(x_rolled: Tensor) -> Tensor:
