@@ -47,7 +47,7 @@ def run_one(task: str, run: str, work: Path, epochs: int, threads: int) -> dict:
         raise SystemExit(f"{flow} does not exist: train the CFM run first")
     frames = json.loads((work / data / "meta" / "info.json").read_text())["total_frames"]
     steps = math.ceil(epochs * frames / batch)
-    name = f"{task}_{run}"
+    name = f"{task}_{run}_e{epochs}"  # the epochs in the name: a 20-epoch head is not taken for a 200-epoch one
     out = work / "adaflow" / name
     head = out / "checkpoints" / "last" / "pretrained_model"
     log = work / "logs" / f"adaflow_train_{name}.log"
@@ -63,18 +63,18 @@ def run_one(task: str, run: str, work: Path, epochs: int, threads: int) -> dict:
     losses = [float(x) for x in re.findall(r"\bloss:(-?[0-9.]+)", log.read_text(errors="replace"))]
     result_file = work / "adaflow" / f"{name}.json"
     if task == "pusht":
-        sweep = work / "sweep" / f"adaflow_{run}"
+        sweep = work / "sweep" / f"adaflow_{run}_e{epochs}"
         if not (sweep / "nfe_sweep.json").is_file():
             _run([sys.executable, "-m", "lerobot_cot.eval.nfe_sweep", str(head), f"--out={sweep}",
-                  f"--labels=adaflow_{run}", "--grid=adaflow:2", "--episodes=100", "--seed=100000",
+                  f"--labels=adaflow_{run}_e{epochs}", "--grid=adaflow:2", "--episodes=100", "--seed=100000",
                   "--batch-size=50", "--low-nfe-max=2"], work / "logs" / f"adaflow_sweep_{name}.log", threads)  # fmt: skip
         rows = load_results(sweep / "nfe_sweep.json")["checkpoints"][0]["results"]
         flow_log = work / "logs" / f"train_{run}.log"
     else:
-        ev = work / "maze" / f"eval_adaflow_{run}"
+        ev = work / "maze" / f"eval_adaflow_{run}_e{epochs}"
         if not (ev / "maze_eval.json").is_file():
             _run([sys.executable, "-m", "lerobot_cot.eval.maze_eval", str(head), f"--out={ev}",
-                  f"--labels=adaflow_{run}", "--grid=adaflow:2", "--rollouts=100", "--seed=0",
+                  f"--labels=adaflow_{run}_e{epochs}", "--grid=adaflow:2", "--rollouts=100", "--seed=0",
                   "--batch-size=50"], work / "logs" / f"adaflow_eval_{name}.log", threads)  # fmt: skip
         rows = load_results(ev / "maze_eval.json")["checkpoints"][0]["results"]
         flow_log = work / "maze" / "logs" / f"train_{run}.log"

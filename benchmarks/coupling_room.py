@@ -7,7 +7,10 @@ random coupling problems of ``P x 64`` normalised training items (LeRobot's hist
 served from memory by ``lerobot_cot.data.fast_data.InMemoryFrames``), pairs fresh noise with them by the
 policy's own ``couple`` and reports: the distinct clusters per coupling problem, the cut in the mean
 action pair cost ``||x0 - x1||^2`` against random pairing, and the fraction of pairs whose noise condition
-is another cluster than its action's. ``ot`` (plain minibatch OT) bounds what any coupling can cut.
+is another cluster than its action's. ``ot`` (plain minibatch OT) bounds what any coupling can cut. For
+a γ rule other than the paper's, each problem is also paired by the paper's rule from the same generator
+state (same noise conditions ``c0``), and the share of problems where the two pairings are identical is
+reported.
 
     python benchmarks/coupling_room.py --dataset-root <work>/datasets/pusht_cchi_90 --out benchmarks/results/pusht_converged
 """
@@ -70,7 +73,7 @@ def main() -> None:
         coupler = make_coupler(cfg)
         prepare_coupler(coupler, cfg, meta)
         g = torch.Generator().manual_seed(a.seed)
-        clusters, cuts, cross = [], [], []
+        clusters, cuts, cross, same = [], [], [], []
         n = a.batch_size * pool
         for _ in range(a.batches):
             idx = torch.randint(len(frames), (n,), generator=g).tolist()
@@ -78,7 +81,13 @@ def main() -> None:
             x1 = batch["action"]
             x0 = torch.randn(x1.shape, generator=g)
             c1, ids = coupler(*coupler_blocks(batch, cfg))
+            state = g.get_state()
             result = couple(x0, x1, coupling, c1=c1 if coupling == "cot" else None, gamma_rule=rule, generator=g)
+            if rule != "paper":  # the same c0 draw under the paper's rule: does the rule change any pair?
+                after = g.get_state()
+                paper = couple(x0, x1, coupling, c1=c1, gamma_rule="paper", generator=g.set_state(state))
+                same.append(bool(torch.equal(paper.perm, result.perm)))
+                g.set_state(after)
             clusters.append(torch.unique(ids).numel())
             cuts.append(1 - result.action_cost_after / result.action_cost_before)
             if result.c0 is not None:
@@ -86,17 +95,23 @@ def main() -> None:
         rows.append({"setting": label, "coupling": coupling, "num_clusters": k, "problem_size": n,
                      "gamma_rule": rule, "block_scaling": scaling,
                      "distinct_clusters": float(np.mean(clusters)), "cost_cut": float(np.mean(cuts)),
-                     "cross_cluster_pairs": float(np.mean(cross)) if cross else None})  # fmt: skip
+                     "cross_cluster_pairs": float(np.mean(cross)) if cross else None,
+                     "same_pairing_as_paper_rule": float(np.mean(same)) if same else None})  # fmt: skip
         r = rows[-1]
         print(f"{label}: {r['distinct_clusters']:.1f} clusters in {n}, cut {100 * r['cost_cut']:.1f}%, "
-              f"cross {'–' if r['cross_cluster_pairs'] is None else f'{100 * r['cross_cluster_pairs']:.2f}%'}",
-              flush=True)  # fmt: skip
+              f"cross {'–' if r['cross_cluster_pairs'] is None else f'{100 * r['cross_cluster_pairs']:.2f}%'}"
+              + (f", same pairing as the paper rule in {100 * r['same_pairing_as_paper_rule']:.1f}% of problems"
+                 if same else ""), flush=True)  # fmt: skip
     lines = ["| setting | items per coupling problem | distinct clusters | action pair cost cut vs random | "
-             "pairs across clusters |", "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+             "pairs across clusters | problems paired as by the paper's γ rule |",
+             "| --- | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
     for r in rows:
         cross_cell = "–" if r["cross_cluster_pairs"] is None else f"{100 * r['cross_cluster_pairs']:.2f}%"
         clusters_cell = "–" if r["coupling"] == "ot" else f"{r['distinct_clusters']:.1f}"
-        lines.append(f"| {r['setting']} | {r['problem_size']} | {clusters_cell} | {100 * r['cost_cut']:.1f}% | {cross_cell} |")
+        same = r["same_pairing_as_paper_rule"]
+        same_cell = "–" if same is None else f"{100 * same:.1f}%"
+        lines.append(f"| {r['setting']} | {r['problem_size']} | {clusters_cell} | {100 * r['cost_cut']:.1f}% "
+                     f"| {cross_cell} | {same_cell} |")  # fmt: skip
     text = "\n".join(lines) + "\n"
     print(text)
     if a.out:

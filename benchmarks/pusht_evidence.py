@@ -73,6 +73,14 @@ def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads
     return load_results(done)["checkpoints"][0]
 
 
+def job_command(method: str, variant: str, seed: int, steps: int, extra: list[str]) -> str:
+    """The driver invocation that trains and sweeps one job (recorded next to its result)."""
+    job = f"{method}:{variant + ':' if variant else ''}s{seed}"
+    args = [e for e in extra if not e.startswith("--seed=")]
+    tail = f" --extra {shlex.quote(f'{method}:{variant}=' + shlex.join(args))}" if variant and args else ""
+    return f"python benchmarks/pusht_evidence.py --work <work> --steps {steps} --jobs {job}{tail}"
+
+
 def coupling_stats(log: Path) -> dict:
     """Means of the coupling statistics of lerobot-train's log lines over the second half of training."""
     import re
@@ -142,9 +150,9 @@ def room_table(runs: list[dict]) -> str:
     for r in runs:
         if r["method"] != "diffusion":
             groups.setdefault((r["method"], r["variant"]), []).append(r)
-    lines = ["| coupling | setting | seeds | action pair cost after / before | cut | distinct clusters per coupling "
+    lines = ["| coupling | setting | steps | seeds | action pair cost after / before | cut | distinct clusters per coupling "
              "| euler 1 | euler 2 | midpoint 2 | gap euler 1 → dopri5 |",
-             "| --- | --- | --- | --- | ---: | ---: | --- | --- | --- | --- |"]  # fmt: skip
+             "| --- | --- | ---: | --- | --- | ---: | ---: | --- | --- | --- | --- |"]  # fmt: skip
 
     def cell(v: tuple[float, float, int] | None) -> str:
         return "–" if v is None else f"{v[0]:.3f}" + (f" ± {v[1]:.3f}" if v[2] > 1 else "")
@@ -162,7 +170,8 @@ def room_table(runs: list[dict]) -> str:
         gap = (f"{np.mean(gaps):+.3f}" + (f" ± {np.std(gaps, ddof=1) / np.sqrt(len(gaps)):.3f}" if len(gaps) > 1 else "")
                if gaps else "–")  # fmt: skip
         lines.append(
-            f"| {method} | {variant or 'default'} | {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} "
+            f"| {method} | {variant or 'default'} | {', '.join(sorted({str(r['steps']) for r in rs}))} "
+            f"| {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} "
             f"| {after:.2f} / {before:.2f} | {100 * (1 - after / before):.1f}% "
             f"| {f'{sum(clusters) / len(clusters):.1f}' if clusters else '–'} "
             f"| {cell(_seed_stats(rs, 'euler', 1))} | {cell(_seed_stats(rs, 'euler', 2))} "
@@ -183,7 +192,7 @@ def plot_coverage(runs: list[dict], path: Path) -> None:
     groups: dict[str, list[dict]] = {}
     for r in runs:
         groups.setdefault(r["method"] + (f" {r['variant']}" if r["variant"] else ""), []).append(r)
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig, ax = plt.subplots(figsize=(9.5, 4.8))
     for name, rs in sorted(groups.items()):
         n = len(rs)
         if rs[0]["method"] == "diffusion":
@@ -210,7 +219,7 @@ def plot_coverage(runs: list[dict], path: Path) -> None:
     ax.set_ylabel("average max coverage")
     ax.set_title("Push-T keypoints, 90 demos, converged budget")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))  # outside: many settings
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -263,6 +272,7 @@ def main() -> None:
         with lock:
             print(f"swept {name}", flush=True)
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
+                "command": job_command(method, variant, seed, a.steps, extra),
                 "extra": extra, "checkpoint": repo_path(ckpt), "coupling_stats":
                 coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
 
@@ -273,6 +283,7 @@ def main() -> None:
             if done.is_file() and last_step(a.work / "train" / name) == a.steps:
                 extra = [f"--seed={seed}", *extras.get(f"{method}:{variant}" if variant else method, [])]
                 runs.append({"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
+                             "command": job_command(method, variant, seed, a.steps, extra),
                              "extra": extra, "checkpoint": repo_path(a.work / "train" / name / "checkpoints" / "last" / "pretrained_model"),
                              "coupling_stats": coupling_stats(a.work / "logs" / f"train_{name}.log"),
                              "sweep": load_results(done)["checkpoints"][0]})  # fmt: skip
@@ -288,8 +299,8 @@ def main() -> None:
             r["checkpoint"] = r["checkpoint"].replace(str(a.work.resolve()), "<work>")
             r["sweep"]["path"] = str(r["sweep"]["path"]).replace(str(a.work.resolve()), "<work>")
         everything = kept + runs
-        write_json(old, {"command": "python benchmarks/pusht_evidence.py --work <work> --steps "
-                         f"{a.steps}", "runs": everything}, indent=1)  # fmt: skip
+        write_json(old, {"command": "python benchmarks/pusht_evidence.py --work <work> --steps <steps> "
+                         "(each run's own in its 'command')", "runs": everything}, indent=1)  # fmt: skip
         (a.out / "converged.md").write_text(seed_table(everything))
         (a.out / "room.md").write_text(room_table(everything))
         plot_coverage(everything, a.out / "coverage_vs_nfe.png")
