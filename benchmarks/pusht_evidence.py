@@ -180,6 +180,52 @@ def room_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _setting_stats(rs: list[dict], solver: str, nfe: int | None) -> tuple[float, float, str] | None:
+    """Mean coverage of one setting and its s.e.: over seeds with two or more, else over episodes."""
+    v = _seed_stats(rs, solver, nfe)
+    if v is None:
+        return None
+    if v[2] > 1:
+        return v[0], v[1], f"{v[2]} seeds"
+    x = next(x for x in rs[0]["sweep"]["results"] if x["solver"] == solver and x["nfe_setting"] == nfe)
+    return v[0], x["avg_max_reward_sem"], "1 seed, s.e. over episodes"
+
+
+def verdict_table(runs: list[dict]) -> str:
+    """Each flow setting against plain CFM (``independent``, default) at euler 1, euler 2 and midpoint 2:
+    the difference, its s.e. (both settings' s.e. in quadrature) and whether it beats CFM by more than
+    two of them."""
+    import math
+
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in runs:
+        if r["method"] != "diffusion":
+            groups.setdefault((r["method"], r["variant"]), []).append(r)
+    base = groups.get(("independent", ""))
+    lines = ["| coupling | setting | steps | seeds | Δ euler 1 (s.e.) | Δ euler 2 (s.e.) | Δ midpoint 2 (s.e.) "
+             "| beats CFM by > 2 s.e. |", "| --- | --- | ---: | --- | --- | --- | --- | --- |"]  # fmt: skip
+    if not base:
+        return "\n".join(lines) + "\n"
+    for (method, variant), rs in sorted(groups.items()):
+        if (method, variant) == ("independent", ""):
+            continue
+        cells, wins = [], []
+        for solver, nfe in (("euler", 1), ("euler", 2), ("midpoint", 2)):
+            a, b = _setting_stats(rs, solver, nfe), _setting_stats(base, solver, nfe)
+            if a is None or b is None:
+                cells.append("–")
+                continue
+            d, se = a[0] - b[0], math.hypot(a[1], b[1])
+            cells.append(f"{d:+.3f} ({se:.3f})")
+            if d > 2 * se:
+                wins.append(f"{solver} {nfe}")
+        seeds = ", ".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
+        steps = ", ".join(sorted({str(r["steps"]) for r in rs}))
+        lines.append(f"| {method} | {variant or 'default'} | {steps} | {seeds} | {' | '.join(cells)} "
+                     f"| {', '.join(wins) if wins else 'no'} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def plot_coverage(runs: list[dict], path: Path) -> None:
     """Coverage vs NFE, one line per (method, variant): euler 1 / 2 / 4 joined, midpoint 2 and dopri5 (at
     its measured mean NFE) as markers, Diffusion Policy's DDIM 10 / DDPM 100; error bars: s.e. over seeds."""
@@ -193,6 +239,7 @@ def plot_coverage(runs: list[dict], path: Path) -> None:
     for r in runs:
         groups.setdefault(r["method"] + (f" {r['variant']}" if r["variant"] else ""), []).append(r)
     fig, ax = plt.subplots(figsize=(9.5, 4.8))
+    ax.set_prop_cycle(color=[plt.get_cmap("tab20")(i) for i in (0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 1, 3, 5, 7)])
     for name, rs in sorted(groups.items()):
         n = len(rs)
         if rs[0]["method"] == "diffusion":
@@ -303,8 +350,9 @@ def main() -> None:
                          "(each run's own in its 'command')", "runs": everything}, indent=1)  # fmt: skip
         (a.out / "converged.md").write_text(seed_table(everything))
         (a.out / "room.md").write_text(room_table(everything))
+        (a.out / "verdict.md").write_text(verdict_table(everything))
         plot_coverage(everything, a.out / "coverage_vs_nfe.png")
-        print(f"wrote {old}, converged.md, room.md and coverage_vs_nfe.png")
+        print(f"wrote {old}, converged.md, room.md, verdict.md and coverage_vs_nfe.png")
 
 
 if __name__ == "__main__":
