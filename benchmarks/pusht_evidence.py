@@ -73,12 +73,14 @@ def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads
     return load_results(done)["checkpoints"][0]
 
 
-def job_command(method: str, variant: str, seed: int, steps: int, extra: list[str]) -> str:
-    """The driver invocation that trains and sweeps one job (recorded next to its result)."""
+def job_command(method: str, variant: str, seed: int, steps: int, args: list[str], quick: bool = False) -> str:
+    """The driver invocation that trains and sweeps one job (recorded next to its result); ``args`` are
+    the variant's ``--extra`` arguments."""
     job = f"{method}:{variant + ':' if variant else ''}s{seed}"
-    args = [e for e in extra if not e.startswith("--seed=")]
     tail = f" --extra {shlex.quote(f'{method}:{variant}=' + shlex.join(args))}" if variant and args else ""
-    return f"python benchmarks/pusht_evidence.py --work <work> --steps {steps} --jobs {job}{tail}"
+    return f"python benchmarks/pusht_evidence.py --work <work> --steps {steps} --jobs {job}{tail}" + (
+        " --quick" if quick else ""
+    )
 
 
 def coupling_stats(log: Path) -> dict:
@@ -319,7 +321,7 @@ def main() -> None:
         with lock:
             print(f"swept {name}", flush=True)
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                "command": job_command(method, variant, seed, a.steps, extra),
+                "command": job_command(method, variant, seed, a.steps, extras.get(f"{method}:{variant}", []), a.quick),
                 "extra": extra, "checkpoint": repo_path(ckpt), "coupling_stats":
                 coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
 
@@ -330,7 +332,7 @@ def main() -> None:
             if done.is_file() and last_step(a.work / "train" / name) == a.steps:
                 extra = [f"--seed={seed}", *extras.get(f"{method}:{variant}" if variant else method, [])]
                 runs.append({"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                             "command": job_command(method, variant, seed, a.steps, extra),
+                             "command": job_command(method, variant, seed, a.steps, extra[1:]),
                              "extra": extra, "checkpoint": repo_path(a.work / "train" / name / "checkpoints" / "last" / "pretrained_model"),
                              "coupling_stats": coupling_stats(a.work / "logs" / f"train_{name}.log"),
                              "sweep": load_results(done)["checkpoints"][0]})  # fmt: skip

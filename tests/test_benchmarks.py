@@ -110,6 +110,11 @@ def test_pusht_evidence_quick_trains_sweeps_and_skips_finished_work(tmp_path):
     assert set(runs) == {"independent_s1", "cot_K4_s1"}
     assert "--policy.num_clusters=4" in runs["cot_K4_s1"]["extra"]
     assert runs["cot_K4_s1"]["coupling_stats"]["clusters"] <= 4
+    # the recorded command is the one that reproduces the job, and the verdict compares it with CFM
+    assert runs["cot_K4_s1"]["command"] == ("python benchmarks/pusht_evidence.py --work <work> --steps 3 "
+                                            "--jobs cot:K4:s1 --extra cot:K4=--policy.num_clusters=4 --quick")
+    verdict = (tmp_path / "out" / "verdict.md").read_text().splitlines()
+    assert [line.split(" | ")[:4] for line in verdict[2:]] == [["| cot", "K4", "3", "1"]]
     for r in runs.values():
         assert [x["solver"] for x in r["sweep"]["results"]] == ["euler", "midpoint"]
         assert not r["checkpoint"].startswith("/") or "work" in r["checkpoint"]
