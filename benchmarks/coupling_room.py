@@ -81,13 +81,11 @@ def main() -> None:
             x1 = batch["action"]
             x0 = torch.randn(x1.shape, generator=g)
             c1, ids = coupler(*coupler_blocks(batch, cfg))
-            state = g.get_state()
+            twin = torch.Generator().set_state(g.get_state())  # the same c0 draw, for the paper's rule
             result = couple(x0, x1, coupling, c1=c1 if coupling == "cot" else None, gamma_rule=rule, generator=g)
-            if rule != "paper":  # the same c0 draw under the paper's rule: does the rule change any pair?
-                after = g.get_state()
-                paper = couple(x0, x1, coupling, c1=c1, gamma_rule="paper", generator=g.set_state(state))
+            if rule != "paper":  # does the rule change any pair?
+                paper = couple(x0, x1, coupling, c1=c1, gamma_rule="paper", generator=twin)
                 same.append(bool(torch.equal(paper.perm, result.perm)))
-                g.set_state(after)
             clusters.append(torch.unique(ids).numel())
             cuts.append(1 - result.action_cost_after / result.action_cost_before)
             if result.c0 is not None:
@@ -108,8 +106,8 @@ def main() -> None:
     for r in rows:
         cross_cell = "–" if r["cross_cluster_pairs"] is None else f"{100 * r['cross_cluster_pairs']:.2f}%"
         clusters_cell = "–" if r["coupling"] == "ot" else f"{r['distinct_clusters']:.1f}"
-        same = r["same_pairing_as_paper_rule"]
-        same_cell = "–" if same is None else f"{100 * same:.1f}%"
+        share = r["same_pairing_as_paper_rule"]
+        same_cell = "–" if share is None else f"{100 * share:.1f}%"
         lines.append(f"| {r['setting']} | {r['problem_size']} | {clusters_cell} | {100 * r['cost_cut']:.1f}% "
                      f"| {cross_cell} | {same_cell} |")  # fmt: skip
     text = "\n".join(lines) + "\n"

@@ -75,9 +75,10 @@ def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads
 
 def job_command(method: str, variant: str, seed: int, steps: int, args: list[str], quick: bool = False) -> str:
     """The driver invocation that trains and sweeps one job (recorded next to its result); ``args`` are
-    the variant's ``--extra`` arguments."""
-    job = f"{method}:{variant + ':' if variant else ''}s{seed}"
-    tail = f" --extra {shlex.quote(f'{method}:{variant}=' + shlex.join(args))}" if variant and args else ""
+    its ``--extra`` arguments."""
+    key = f"{method}:{variant}" if variant else method
+    job = f"{key}:s{seed}"
+    tail = f" --extra {shlex.quote(f'{key}=' + shlex.join(args))}" if args else ""
     return f"python benchmarks/pusht_evidence.py --work <work> --steps {steps} --jobs {job}{tail}" + (
         " --quick" if quick else ""
     )
@@ -131,6 +132,21 @@ def seed_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _flow_groups(runs: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    """The flow runs (not Diffusion Policy) by (method, variant)."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in runs:
+        if r["method"] != "diffusion":
+            groups.setdefault((r["method"], r["variant"]), []).append(r)
+    return groups
+
+
+def _steps_seeds(rs: list[dict]) -> str:
+    """The ``| steps | seeds`` cells of one setting."""
+    return (f"{', '.join(sorted({str(r['steps']) for r in rs}))} "
+            f"| {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))}")  # fmt: skip
+
+
 def _seed_stats(rs: list[dict], solver: str, nfe: int | None) -> tuple[float, float, int] | None:
     """Mean over seeds, its s.e. (0 for one seed) and the number of seeds of one setting's coverage."""
     import numpy as np
@@ -148,10 +164,7 @@ def room_table(runs: list[dict]) -> str:
     at NFE 1 and 2 (mean ± s.e. over seeds) and the euler 1 -> dopri5 gap."""
     import numpy as np
 
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for r in runs:
-        if r["method"] != "diffusion":
-            groups.setdefault((r["method"], r["variant"]), []).append(r)
+    groups = _flow_groups(runs)
     lines = ["| coupling | setting | steps | seeds | action pair cost after / before | cut | distinct clusters per coupling "
              "| euler 1 | euler 2 | midpoint 2 | gap euler 1 → dopri5 |",
              "| --- | --- | ---: | --- | --- | ---: | ---: | --- | --- | --- | --- |"]  # fmt: skip
@@ -172,8 +185,7 @@ def room_table(runs: list[dict]) -> str:
         gap = (f"{np.mean(gaps):+.3f}" + (f" ± {np.std(gaps, ddof=1) / np.sqrt(len(gaps)):.3f}" if len(gaps) > 1 else "")
                if gaps else "–")  # fmt: skip
         lines.append(
-            f"| {method} | {variant or 'default'} | {', '.join(sorted({str(r['steps']) for r in rs}))} "
-            f"| {', '.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} "
+            f"| {method} | {variant or 'default'} | {_steps_seeds(rs)} "
             f"| {after:.2f} / {before:.2f} | {100 * (1 - after / before):.1f}% "
             f"| {f'{sum(clusters) / len(clusters):.1f}' if clusters else '–'} "
             f"| {cell(_seed_stats(rs, 'euler', 1))} | {cell(_seed_stats(rs, 'euler', 2))} "
@@ -182,15 +194,13 @@ def room_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _setting_stats(rs: list[dict], solver: str, nfe: int | None) -> tuple[float, float, str] | None:
+def _setting_stats(rs: list[dict], solver: str, nfe: int | None) -> tuple[float, float] | None:
     """Mean coverage of one setting and its s.e.: over seeds with two or more, else over episodes."""
     v = _seed_stats(rs, solver, nfe)
-    if v is None:
-        return None
-    if v[2] > 1:
-        return v[0], v[1], f"{v[2]} seeds"
+    if v is None or v[2] > 1:
+        return v and v[:2]
     x = next(x for x in rs[0]["sweep"]["results"] if x["solver"] == solver and x["nfe_setting"] == nfe)
-    return v[0], x["avg_max_reward_sem"], "1 seed, s.e. over episodes"
+    return v[0], x["avg_max_reward_sem"]
 
 
 def verdict_table(runs: list[dict]) -> str:
@@ -199,10 +209,7 @@ def verdict_table(runs: list[dict]) -> str:
     two of them."""
     import math
 
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for r in runs:
-        if r["method"] != "diffusion":
-            groups.setdefault((r["method"], r["variant"]), []).append(r)
+    groups = _flow_groups(runs)
     base = groups.get(("independent", ""))
     lines = ["| coupling | setting | steps | seeds | Δ euler 1 (s.e.) | Δ euler 2 (s.e.) | Δ midpoint 2 (s.e.) "
              "| beats CFM by > 2 s.e. |", "| --- | --- | ---: | --- | --- | --- | --- | --- |"]  # fmt: skip
@@ -221,9 +228,7 @@ def verdict_table(runs: list[dict]) -> str:
             cells.append(f"{d:+.3f} ({se:.3f})")
             if d > 2 * se:
                 wins.append(f"{solver} {nfe}")
-        seeds = ", ".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
-        steps = ", ".join(sorted({str(r["steps"]) for r in rs}))
-        lines.append(f"| {method} | {variant or 'default'} | {steps} | {seeds} | {' | '.join(cells)} "
+        lines.append(f"| {method} | {variant or 'default'} | {_steps_seeds(rs)} | {' | '.join(cells)} "
                      f"| {', '.join(wins) if wins else 'no'} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
@@ -241,7 +246,8 @@ def plot_coverage(runs: list[dict], path: Path) -> None:
     for r in runs:
         groups.setdefault(r["method"] + (f" {r['variant']}" if r["variant"] else ""), []).append(r)
     fig, ax = plt.subplots(figsize=(9.5, 4.8))
-    ax.set_prop_cycle(color=[plt.get_cmap("tab20")(i) for i in (0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 1, 3, 5, 7)])
+    tab20 = plt.get_cmap("tab20").colors
+    ax.set_prop_cycle(color=[*tab20[::2], *tab20[1::2]])  # 20 distinct colours, the strong ones first
     for name, rs in sorted(groups.items()):
         n = len(rs)
         if rs[0]["method"] == "diffusion":
@@ -307,9 +313,12 @@ def main() -> None:
                         "--episodes=90", "--repo-id=local/pusht_cchi_90", "--no-images"], check=True)  # fmt: skip
     lock = threading.Lock()
 
+    def variant_args(method: str, variant: str) -> list[str]:
+        return extras.get(f"{method}:{variant}" if variant else method, [])
+
     def run(job: tuple[str, str, str, int]) -> dict:
         name, method, variant, seed = job
-        extra = [f"--seed={seed}", *quick, *extras.get(f"{method}:{variant}" if variant else method, [])]
+        extra = [f"--seed={seed}", *quick, *variant_args(method, variant)]
         if method == "diffusion" and quick:
             extra = [e for e in extra if not e.startswith(("--policy.time_embed_dim", "--policy.spatial_softmax"))]
         if variant and f"{method}:{variant}" not in extras:
@@ -321,7 +330,7 @@ def main() -> None:
         with lock:
             print(f"swept {name}", flush=True)
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                "command": job_command(method, variant, seed, a.steps, extras.get(f"{method}:{variant}", []), a.quick),
+                "command": job_command(method, variant, seed, a.steps, variant_args(method, variant), a.quick),
                 "extra": extra, "checkpoint": repo_path(ckpt), "coupling_stats":
                 coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
 
@@ -330,9 +339,9 @@ def main() -> None:
         for name, method, variant, seed in jobs:
             done = a.work / "sweep" / name / "nfe_sweep.json"
             if done.is_file() and last_step(a.work / "train" / name) == a.steps:
-                extra = [f"--seed={seed}", *extras.get(f"{method}:{variant}" if variant else method, [])]
+                extra = [f"--seed={seed}", *variant_args(method, variant)]
                 runs.append({"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                             "command": job_command(method, variant, seed, a.steps, extra[1:]),
+                             "command": job_command(method, variant, seed, a.steps, variant_args(method, variant)),
                              "extra": extra, "checkpoint": repo_path(a.work / "train" / name / "checkpoints" / "last" / "pretrained_model"),
                              "coupling_stats": coupling_stats(a.work / "logs" / f"train_{name}.log"),
                              "sweep": load_results(done)["checkpoints"][0]})  # fmt: skip
