@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from common import repo_path, write_json
 from pusht_cpu import _run, logged_bar
+from resumable_train import last_step
 
 from lerobot_cot.eval.settings import load_results
 
@@ -50,6 +51,18 @@ FLOW_GRID = "euler:1,euler:2"  # the flow's own rows the head is compared with
 SIZE = {"pusht": ["--episodes=100", "--batch-size=50"], "maze": ["--rollouts=100", "--batch-size=50"]}
 QUICK_SIZE = {"pusht": ["--episodes=2", "--batch-size=2", "--episode-length=20"],
               "maze": ["--rollouts=2", "--batch-size=2", "--episode-length=40"]}  # fmt: skip
+
+
+def _flow_dir(task: str, run: str, work: Path) -> Path:
+    return work / TASKS[task][2] / run / "checkpoints" / "last" / "pretrained_model"
+
+
+def _frames(task: str, work: Path) -> int:
+    return json.loads((work / TASKS[task][0] / "meta" / "info.json").read_text())["total_frames"]
+
+
+def _log_freq(per_block: int) -> int:
+    return max(1, per_block // 20)  # 20 loss lines per block: the loss of the first e epochs can be cut out
 
 
 def head_steps(epochs: int, frames: int, batch: int, block: int) -> int:
@@ -82,66 +95,65 @@ def train_head(
     task: str, run: str, work: Path, epochs: int, block: int, threads: int
 ) -> tuple[Path, int, Path]:
     """Train (or finish) the head of ``run`` for ``epochs``; returns its folder, steps per block, log."""
-    data, repo_id, runs, batch = TASKS[task]
-    flow = work / runs / run / "checkpoints" / "last" / "pretrained_model"
+    _, repo_id, _, batch = TASKS[task]
+    flow = _flow_dir(task, run, work)
     if not flow.is_dir():
         raise SystemExit(f"{flow} does not exist: train the CFM run first")
-    frames = json.loads((work / data / "meta" / "info.json").read_text())["total_frames"]
-    steps = head_steps(epochs, frames, batch, block)
+    steps = head_steps(epochs, _frames(task, work), batch, block)
     per_block = steps * block // epochs
     name = f"{task}_{run}_e{epochs}"  # epochs in the name: a 20-epoch run is never taken for a 200-epoch one
     out = work / "adaflow" / name
     log = work / "logs" / f"adaflow_train_{name}.log"
-    done = max(checkpoints_by_step(out), default=0)
-    if done >= steps:
+    done = last_step(out)
+    if done is not None and done >= steps:
         return out, per_block, log
     seed = int(run.rsplit("_s", 1)[-1]) if "_s" in run else 1000
-    if done == 0:
+    if done is None:
         if out.exists():
             shutil.rmtree(out)  # started, but never reached its first checkpoint
         cmd = [
             sys.executable, "-m", "lerobot_cot.data.fast_data", f"--policy.path={flow}", "--policy.adaflow=true",
             "--policy.solver=adaflow", "--policy.num_inference_steps=2", f"--dataset.repo_id={repo_id}",
-            f"--dataset.root={work / data}", f"--batch_size={batch}", f"--steps={steps}", f"--save_freq={per_block}",
-            f"--log_freq={max(1, per_block // 20)}", f"--output_dir={out}", f"--seed={seed}", "--wandb.enable=false",
-            "--policy.push_to_hub=false", "--num_workers=0", f"--job_name=adaflow_{name}",
+            f"--dataset.root={work / TASKS[task][0]}", f"--batch_size={batch}", f"--steps={steps}",
+            f"--save_freq={per_block}", f"--log_freq={_log_freq(per_block)}", f"--output_dir={out}", f"--seed={seed}",
+            "--wandb.enable=false", "--policy.push_to_hub=false", "--num_workers=0", f"--job_name=adaflow_{name}",
         ]  # fmt: skip
     else:  # resume from the newest checkpoint (LeRobot's --resume)
         cmd = [sys.executable, "-m", "lerobot_cot.data.fast_data",
                f"--config_path={out / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}", "--resume=true"]  # fmt: skip
-    previous = log.read_text(errors="replace") if log.is_file() else ""  # _run overwrites: keep it
-    _run(cmd, log, threads)
-    if previous:
-        log.write_text(previous + log.read_text(errors="replace"))
-    if max(checkpoints_by_step(out), default=0) < steps:
+    _run(cmd, log, threads, append=done is not None)  # a resumed training's log follows its first part
+    if (last_step(out) or 0) < steps:
         raise RuntimeError(f"{out} ended before step {steps}; see {log}")
     return out, per_block, log
 
 
+def _evaluate(task: str, ckpt: Path, out: Path, label: str, grid: str, log: Path, threads: int) -> list[dict]:
+    """``ckpt``'s results at ``grid`` on the task's env seeds (read back from ``out`` when already there)."""
+    if task == "pusht":
+        done = out / "nfe_sweep.json"
+        cmd = ["lerobot_cot.eval.nfe_sweep", "--seed=100000", "--low-nfe-max=2"]
+    else:
+        done = out / "maze_eval.json"
+        cmd = ["lerobot_cot.eval.maze_eval", "--seed=0"]
+    if not done.is_file():
+        _run([sys.executable, "-m", cmd[0], str(ckpt), f"--out={out}", f"--labels={label}", f"--grid={grid}",
+              *SIZE[task], *cmd[1:]], log, threads)  # fmt: skip
+    return [_lean(r) for r in load_results(done)["checkpoints"][0]["results"]]
+
+
 def flow_rows(task: str, run: str, work: Path, threads: int) -> list[dict]:
     """The flow's own euler 1 / euler 2 results on the head's env seeds (its sweep, or one made here)."""
-    _, _, runs, _ = TASKS[task]
-    flow = work / runs / run / "checkpoints" / "last" / "pretrained_model"
-    if task == "pusht":
-        sweep = work / "sweep" / run / "nfe_sweep.json"  # pusht_evidence.py's sweep of this run
-        if not sweep.is_file():
-            _run([sys.executable, "-m", "lerobot_cot.eval.nfe_sweep", str(flow), f"--out={sweep.parent}",
-                  f"--labels={run}", f"--grid={FLOW_GRID}", *SIZE[task], "--seed=100000", "--low-nfe-max=2"],
-                 work / "logs" / f"sweep_{run}.log", threads)  # fmt: skip
-        rows = load_results(sweep)["checkpoints"][0]["results"]
+    if task == "pusht":  # pusht_evidence.py's sweep of this run, or one of its euler 1 / euler 2 only
+        rows = _evaluate(task, _flow_dir(task, run, work), work / "sweep" / run, run, FLOW_GRID,
+                         work / "logs" / f"sweep_{run}.log", threads)  # fmt: skip
     else:
         ev = work / "maze" / f"eval_{run.rsplit('_', 1)[-1]}" / "maze_eval.json"  # maze.py's evaluation
         if ev.is_file():
-            rows = [c for c in load_results(ev)["checkpoints"] if c["coupling"] == "independent"][0][
-                "results"
-            ]
+            (flow,) = [c for c in load_results(ev)["checkpoints"] if c["coupling"] == "independent"]
+            rows = flow["results"]
         else:
-            ev = work / "maze" / f"eval_flow_{run}" / "maze_eval.json"
-            if not ev.is_file():
-                _run([sys.executable, "-m", "lerobot_cot.eval.maze_eval", str(flow), f"--out={ev.parent}",
-                      f"--labels={run}", f"--grid={FLOW_GRID}", *SIZE[task], "--seed=0"],
-                     work / "logs" / f"maze_eval_flow_{run}.log", threads)  # fmt: skip
-            rows = load_results(ev)["checkpoints"][0]["results"]
+            rows = _evaluate(task, _flow_dir(task, run, work), work / "maze" / f"eval_flow_{run}", run, FLOW_GRID,
+                             work / "logs" / f"maze_eval_flow_{run}.log", threads)  # fmt: skip
     return [_lean(r) for r in rows if (r["solver"], r.get("nfe_setting")) in (("euler", 1), ("euler", 2))]
 
 
@@ -150,20 +162,12 @@ def _lean(r: dict) -> dict:
 
 
 def evaluate(task: str, run: str, head: Path, epochs: int, work: Path, threads: int) -> list[dict]:
+    """The head checkpoint at ``adaflow:2``."""
     tag = f"adaflow_{run}_e{epochs}"
-    if task == "pusht":
-        out = work / "sweep" / tag
-        if not (out / "nfe_sweep.json").is_file():
-            _run([sys.executable, "-m", "lerobot_cot.eval.nfe_sweep", str(head), f"--out={out}", f"--labels={tag}",
-                  "--grid=adaflow:2", *SIZE[task], "--seed=100000", "--low-nfe-max=2"],
-                 work / "logs" / f"adaflow_sweep_{task}_{run}_e{epochs}.log", threads)  # fmt: skip
-        return [_lean(r) for r in load_results(out / "nfe_sweep.json")["checkpoints"][0]["results"]]
-    out = work / "maze" / f"eval_{tag}"
-    if not (out / "maze_eval.json").is_file():
-        _run([sys.executable, "-m", "lerobot_cot.eval.maze_eval", str(head), f"--out={out}", f"--labels={tag}",
-              "--grid=adaflow:2", *SIZE[task], "--seed=0"],
-             work / "logs" / f"adaflow_eval_{task}_{run}_e{epochs}.log", threads)  # fmt: skip
-    return [_lean(r) for r in load_results(out / "maze_eval.json")["checkpoints"][0]["results"]]
+    out = work / "sweep" / tag if task == "pusht" else work / "maze" / f"eval_{tag}"
+    log = work / "logs" / (f"adaflow_sweep_{task}_{run}_e{epochs}.log" if task == "pusht"
+                           else f"adaflow_eval_{task}_{run}_e{epochs}.log")  # fmt: skip
+    return _evaluate(task, head, out, tag, "adaflow:2", log, threads)
 
 
 def run_one(task: str, run: str, work: Path, epochs: int, eval_epochs: list[int], threads: int) -> list[dict]:
@@ -171,8 +175,7 @@ def run_one(task: str, run: str, work: Path, epochs: int, eval_epochs: list[int]
         raise SystemExit(f"--eval-epochs {eval_epochs} go past --epochs {epochs}")
     block = math.gcd(*eval_epochs, epochs)
     out, per_block, log = train_head(task, run, work, epochs, block, threads)
-    data, _, runs, batch = TASKS[task]
-    frames = json.loads((work / data / "meta" / "info.json").read_text())["total_frames"]
+    batch, frames = TASKS[task][3], _frames(task, work)
     flow_log = (work / "maze" if task == "maze" else work) / "logs" / f"train_{run}.log"
     head_rate, flow_rate = logged_bar(log), logged_bar(flow_log)
     losses = [float(x) for x in re.findall(r"\bloss:(-?[0-9.]+)", log.read_text(errors="replace"))]
@@ -182,11 +185,11 @@ def run_one(task: str, run: str, work: Path, epochs: int, eval_epochs: list[int]
     for e in eval_epochs:
         steps = e // block * per_block
         head = ckpts[steps]
-        upto = losses[: steps // max(1, per_block // 20)]  # the logged losses of the first e epochs
+        upto = losses[: steps // _log_freq(per_block)]  # the logged losses of the first e epochs
         result = {
             "task": task, "run": run, "epochs": e, "trained_in": f"{out.name} ({epochs} epochs)", "frames": frames,
             "batch_size": batch, "steps": steps, "measured": datetime.date.today().isoformat(),
-            "flow_checkpoint": repo_path(work / runs / run / "checkpoints" / "last" / "pretrained_model"),
+            "flow_checkpoint": repo_path(_flow_dir(task, run, work)),
             "head_checkpoint": repo_path(head),
             "head_s_per_step": head_rate[1] / head_rate[0] if head_rate else None,
             "flow_s_per_step": flow_rate[1] / flow_rate[0] if flow_rate else None,

@@ -36,10 +36,11 @@ def _env(threads: int) -> dict:
     return env
 
 
-def _run(cmd: list[str], log: Path, threads: int) -> float:
+def _run(cmd: list[str], log: Path, threads: int, append: bool = False) -> float:
+    """Run ``cmd`` with its output in ``log`` (``append``: after what is there, e.g. a resumed training)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with open(log, "w") as f:
+    with open(log, "a" if append else "w") as f:
         rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env(threads), cwd=ROOT).returncode
     if rc != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({rc}); see {log}")
