@@ -31,6 +31,8 @@ from resumable_train import last_step, train
 from lerobot_cot.eval.settings import load_results
 
 FLOW_GRID = "euler:1,euler:2,midpoint:2,euler:4,dopri5"
+# objective shortcut / meanflow: their own N-step rules, every setting on the full --episodes
+OBJECTIVE_GRID = "euler:1,euler:2,euler:4"
 DIFFUSION_GRID = "ddim:10,ddpm:100"
 STEP1 = (
     [f"independent:s{s}" for s in (1000, 2000, 3000)]
@@ -52,12 +54,21 @@ def parse_job(spec: str) -> tuple[str, str, str, int]:
     return name, method, variant, seed
 
 
-def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads: int, quick: bool = False) -> dict:
+def objective_of(args: list[str]) -> str:
+    """The training objective a run's lerobot-train arguments set (``flow`` when none does)."""
+    found = [a.split("=", 1)[1] for a in args if a.startswith("--policy.objective=")]
+    return found[-1] if found else "flow"
+
+
+def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads: int, quick: bool = False,
+          objective: str = "flow") -> dict:  # fmt: skip
     out = work / "sweep" / name
     done = out / "nfe_sweep.json"
     if done.is_file():
         return load_results(done)["checkpoints"][0]
     grid, low_max, high = (DIFFUSION_GRID, 10, 50) if method == "diffusion" else (FLOW_GRID, 2, 50)
+    if objective != "flow":
+        grid, low_max = OBJECTIVE_GRID, 4
     if quick:
         grid = "ddim:2" if method == "diffusion" else "euler:1,midpoint:2"
     cmd = [
@@ -326,11 +337,11 @@ def main() -> None:
         ckpt = train(a.work, name, method, a.steps, a.save_freq, extra, a.threads, root)
         with lock:
             print(f"trained {name} ({last_step(a.work / 'train' / name)} steps)", flush=True)
-        result = sweep(a.work, name, method, ckpt, a.episodes, a.threads, a.quick)
+        result = sweep(a.work, name, method, ckpt, a.episodes, a.threads, a.quick, objective_of(extra))
         with lock:
             print(f"swept {name}", flush=True)
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                "command": job_command(method, variant, seed, a.steps, variant_args(method, variant), a.quick),
+                **({"objective": objective_of(extra)} if method != "diffusion" else {}), "command": job_command(method, variant, seed, a.steps, variant_args(method, variant), a.quick),
                 "extra": extra, "checkpoint": repo_path(ckpt), "coupling_stats":
                 coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
 
@@ -341,7 +352,7 @@ def main() -> None:
             if done.is_file() and last_step(a.work / "train" / name) == a.steps:
                 extra = [f"--seed={seed}", *variant_args(method, variant)]
                 runs.append({"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                             "command": job_command(method, variant, seed, a.steps, variant_args(method, variant)),
+                             **({"objective": objective_of(extra)} if method != "diffusion" else {}), "command": job_command(method, variant, seed, a.steps, variant_args(method, variant)),
                              "extra": extra, "checkpoint": repo_path(a.work / "train" / name / "checkpoints" / "last" / "pretrained_model"),
                              "coupling_stats": coupling_stats(a.work / "logs" / f"train_{name}.log"),
                              "sweep": load_results(done)["checkpoints"][0]})  # fmt: skip
@@ -353,6 +364,9 @@ def main() -> None:
         old = a.out / "runs.json"
         kept = [r for r in (json.loads(old.read_text())["runs"] if old.is_file() else [])
                 if r["name"] not in {x["name"] for x in runs}]  # fmt: skip
+        for r in kept:  # rows from before the objective axis trained the flow objective
+            if r["method"] != "diffusion":
+                r.setdefault("objective", "flow")
         for r in runs:  # the work folder lies outside the repository: name it, not the machine's path
             r["checkpoint"] = r["checkpoint"].replace(str(a.work.resolve()), "<work>")
             r["sweep"]["path"] = str(r["sweep"]["path"]).replace(str(a.work.resolve()), "<work>")

@@ -40,9 +40,11 @@ from torch import Tensor, nn
 from lerobot_cot.core.condition_coupler import ConditionCoupler, fit_coupler
 from lerobot_cot.core.coupling import couple
 from lerobot_cot.core.flow import flow_matching_loss, interpolate
+from lerobot_cot.core.objectives import objective_loss, sampling_step
 from lerobot_cot.core.solvers import integrate
 
 METHODS = {"CFM": "independent", "OT-CFM": "ot", "COT-CFM": "cot"}
+SHORTCUT_FINEST = 128  # M: the finest shortcut step 1/M, as the policy's default
 SOLVERS = [("euler", 1), ("euler", 2), ("dopri5", 0)]
 PAPER = {  # W2^2, euler 1 / euler 2 / dopri5 (NFE)
     "moons": {"CFM": (1.490, 1.094, 0.335, 134), "OT-CFM": (0.777, 0.709, 0.683, 74),
@@ -105,16 +107,21 @@ TASKS = {"moons": Task("moons", 2), "fork": Task("fork", 1)}
 
 
 class MLP(nn.Module):
-    def __init__(self, dim: int, width: int = 64):
+    """``second_time``: a third scalar input, the step length ``s`` of the shortcut / MeanFlow objectives."""
+
+    def __init__(self, dim: int, width: int = 64, second_time: bool = False):
         super().__init__()
+        self.second_time = second_time
         self.net = nn.Sequential(
-            nn.Linear(dim + 2, width), nn.SELU(),
+            nn.Linear(dim + 2 + second_time, width), nn.SELU(),
             nn.Linear(width, width), nn.SELU(),
             nn.Linear(width, width), nn.SELU(),
             nn.Linear(width, dim),
         )  # fmt: skip
 
-    def forward(self, t: Tensor, x: Tensor, c: Tensor) -> Tensor:
+    def forward(self, t: Tensor, x: Tensor, c: Tensor, s: Tensor | None = None) -> Tensor:
+        if self.second_time:
+            return self.net(torch.cat([x, t[:, None], c[:, None], s[:, None]], 1))
         return self.net(torch.cat([x, t[:, None], c[:, None]], 1))
 
 
@@ -128,12 +135,15 @@ def make_coupler(task: Task, k: int, seed: int) -> ConditionCoupler:
 
 
 def train(
-    task: Task, method: str, seed: int, steps: int, k: int = 2, batch: int = 256, gamma: float | str = "auto"
+    task: Task, method: str, seed: int, steps: int, k: int = 2, batch: int = 256, gamma: float | str = "auto",
+    objective: str = "flow", options: dict | None = None,
 ) -> MLP:
+    """``objective`` != "flow" trains through core.objectives (its self-consistency targets, if any, from
+    the current weights: the toy keeps no EMA); "flow" is the original loop, step for step."""
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     g_pair = torch.Generator().manual_seed(seed + 1)  # own stream: every method sees the same data
-    model = MLP(task.dim)
+    model = MLP(task.dim, second_time=objective != "flow")
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     coupler = make_coupler(task, k, seed) if METHODS[method] == "cot" else None
     for _ in range(steps):
@@ -142,8 +152,15 @@ def train(
         x0 = task.source(batch, g)
         cond = coupler(None, [c[:, None]])[0] if coupler is not None else None
         x0 = couple(x0, x1, METHODS[method], c1=cond, gamma=gamma, generator=g_pair).x0
-        t = torch.rand(batch, generator=g)
-        loss = flow_matching_loss(model(t, interpolate(x0, x1, t), c), x0, x1)
+        if objective == "flow":
+            t = torch.rand(batch, generator=g)
+            loss = flow_matching_loss(model(t, interpolate(x0, x1, t), c), x0, x1)
+        else:
+
+            def f(x: Tensor, t: Tensor, s: Tensor, c: Tensor = c) -> Tensor:
+                return model(t, x, c[: x.shape[0]], s)  # the batch's first rows (core.objectives' contract)
+
+            loss = objective_loss(objective, f, x0, x1, generator=g, **(options or {})).losses.mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -163,20 +180,22 @@ def w2sq(a: Tensor, b: Tensor) -> float:
 
 @torch.no_grad()
 def generate(
-    model: MLP, task: Task, c: Tensor, solver: str, nfe: int, g: torch.Generator
+    model: MLP, task: Task, c: Tensor, solver: str, nfe: int, g: torch.Generator, objective: str = "flow"
 ) -> tuple[Tensor, int]:
     x0 = task.source(c.shape[0], g)
-    return integrate(lambda t, x: model(t, x, c), x0, solver=solver, num_inference_steps=max(nfe, 1))
+    s_value = sampling_step(objective, solver, max(nfe, 1), SHORTCUT_FINEST)
+    s = None if s_value is None else torch.full((c.shape[0],), s_value)
+    return integrate(lambda t, x: model(t, x, c, s), x0, solver=solver, num_inference_steps=max(nfe, 1))
 
 
-def evaluate(model: MLP, task: Task, seed: int) -> dict:
+def evaluate(model: MLP, task: Task, seed: int, objective: str = "flow") -> dict:
     out = {}
     for solver, nfe in SOLVERS:
         g = torch.Generator().manual_seed(20_000 + seed)
         per, gens, tgts, used = [], [], [], []
         for cv in task.eval_conditions():
             c = torch.full((task.eval_samples(),), cv)
-            x, n_used = generate(model, task, c, solver, nfe, g)
+            x, n_used = generate(model, task, c, solver, nfe, g, objective)
             y = task.target(c, g)
             per.append(w2sq(x, y))
             gens.append(x)
@@ -208,21 +227,25 @@ def trajectories(model: MLP, task: Task, c: Tensor, g: torch.Generator, n_steps:
 
 
 def run(
-    task_name: str, method: str, seed: int, steps: int, k: int = 2, gamma: float | str = "auto"
+    task_name: str, method: str, seed: int, steps: int, k: int = 2, gamma: float | str = "auto",
+    objective: str = "flow", options: dict | None = None,
 ) -> tuple[MLP, dict]:
     task = TASKS[task_name]
     t0 = time.perf_counter()
-    model = train(task, method, seed, steps, k, gamma=gamma)
-    res = evaluate(model, task, seed)
+    model = train(task, method, seed, steps, k, gamma=gamma, objective=objective, options=options)
+    res = evaluate(model, task, seed, objective)
     res["train_s"] = time.perf_counter() - t0
     return model, res
 
 
 def summarise(results: list[dict]) -> dict:
-    """Mean and sample standard deviation over seeds, per (task, method, K, steps, solver, metric)."""
+    """Mean and sample standard deviation over seeds, per (task, method, K, steps[, objective], solver,
+    metric); the objective is in the key only where it is not "flow" (the keys of the earlier results)."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
-        groups.setdefault((r["task"], r["method"], r["k"], r["steps"]), []).append(r["metrics"])
+        obj = r.get("objective", "flow")
+        key = (r["task"], r["method"], r["k"], r["steps"]) + (() if obj == "flow" else (obj,))
+        groups.setdefault(key, []).append(r["metrics"])
     out = {}
     for key, ms in groups.items():
         agg = {}
@@ -275,6 +298,23 @@ def k_table(summary: dict, task: str, ks: list[int], steps: int) -> str:
     return "\n".join(rows)
 
 
+def objective_table(summary: dict, task: str, steps: int, objectives: list[str]) -> str:
+    """Conditional W2^2 per objective x coupling at euler 1 / euler 2 (and dopri5), mean ± sd over seeds."""
+    rows = ["| objective | coupling | seeds | euler NFE 1 | euler NFE 2 | dopri5 (NFE) |",
+            "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for obj in dict.fromkeys(["flow", *objectives]):
+        for method in METHODS:
+            k = 2 if method == "COT-CFM" else 0
+            s = summary.get(f"{task}/{method}/{k}/{steps}" + ("" if obj == "flow" else f"/{obj}"))
+            if s is None:
+                continue
+            cells = [f"{s[x]['conditional'][0]:.3f} ± {s[x]['conditional'][1]:.3f}" for x in ("euler1", "euler2")]
+            d = s["dopri5"]["conditional"]
+            rows.append(f"| {obj} | {method} | {s['seeds']} | {' | '.join(cells)} | {d[0]:.3f} ± {d[1]:.3f} "
+                        f"({s['dopri5']['nfe'][0]:.0f}) |")  # fmt: skip
+    return "\n".join(rows)
+
+
 def plot(models: dict, out: Path) -> None:
     import matplotlib
 
@@ -323,10 +363,13 @@ def plot(models: dict, out: Path) -> None:
 
 def report(out: Path) -> str:
     """Merge every ``results_<task>.json`` under ``out`` into ``table.md`` and ``toy.png``."""
-    results, steps, ks = [], {}, {}
+    results, steps, ks, objectives = [], {}, {}, {}
     for f in sorted(out.glob("results_*.json")):  # a task may have a main file and a sweep-only file
         d = json.loads(f.read_text())
         results += d["runs"]
+        if d.get("objectives"):  # an objective run (--objectives): its own table, its own step count
+            objectives.setdefault(d["task"], {})[d["steps"]] = d["objectives"]
+            continue
         st, kst, seeds = steps.get(d["task"], (0, 0, 0))
         if not d.get("sweep_only"):
             st, seeds = d["steps"], d["seeds"]
@@ -337,9 +380,13 @@ def report(out: Path) -> str:
         ks.setdefault(d["task"], [])
     summary = summarise(results)
     lines = []
-    for task, (st, kst, seeds) in steps.items():
-        lines += [f"## {task}: {st} training steps, batch 256, {seeds} seed(s)"]
-        for metric in ("conditional", "pooled"):
+    for task in {**steps, **objectives}:
+        st, kst, seeds = steps.get(task, (0, 0, 0))
+        if task not in steps:  # objective runs only
+            lines += [f"## {task}"]
+            ks.setdefault(task, [])
+        lines += [] if task not in steps else [f"## {task}: {st} training steps, batch 256, {seeds} seed(s)"]
+        for metric in ("conditional", "pooled") if task in steps else ():
             lines += ["", f"W2^2 {metric} (mean ± sd over seeds):", "", table(summary, task, metric, st)]
         if ks[task]:
             lines += [
@@ -349,6 +396,9 @@ def report(out: Path) -> str:
                 k_table(summary, task, ks[task], kst),
                 "",
             ]
+        for ost, objs in sorted(objectives.get(task, {}).items()):
+            lines += ["", f"Objectives ({ost} steps; conditional W2^2, mean ± sd over seeds; the flow rows "
+                      f"are the table above where the steps match):", "", objective_table(summary, task, ost, objs), ""]  # fmt: skip
     text = "\n".join(lines) + "\n"
     (out / "table.md").write_text(text)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -365,6 +415,44 @@ def report(out: Path) -> str:
     return text
 
 
+def objective_options(label: str) -> tuple[str, dict]:
+    """``"meanflow@0.5"`` -> ("meanflow", {"equal_fraction": 0.5}); other labels take the defaults."""
+    name, _, arg = label.partition("@")
+    if arg:
+        if name != "meanflow":
+            raise SystemExit(f"--objectives: only meanflow takes @<equal_fraction>, got {label!r}")
+        return name, {"equal_fraction": float(arg)}
+    return name, ({"finest_steps": SHORTCUT_FINEST} if name == "shortcut" else {})
+
+
+def run_objectives(a: argparse.Namespace) -> None:
+    """Every objective of ``--objectives`` x every coupling x ``--seeds`` seeds; one json per task."""
+    torch.set_num_threads(1)
+    steps = a.steps or (400 if a.quick else 50_000)
+    seeds = 1 if a.quick else a.seeds
+    labels = a.objectives.split(",")
+    a.out.mkdir(parents=True, exist_ok=True)
+    for task in ["moons"] if a.quick else a.tasks.split(","):
+        path = a.out / f"results_{task}_objectives_{steps}.json"
+        done = json.loads(path.read_text())["runs"] if path.exists() else []  # resumable per run
+        have = {(r["method"], r["objective"], r["seed"]) for r in done}
+        for label in labels:
+            objective, options = objective_options(label)
+            for method in METHODS:
+                for seed in range(seeds):
+                    if (method, label, seed) in have:
+                        continue
+                    _, res = run(task, method, seed, steps, 2 if method == "COT-CFM" else 0,
+                                 objective=objective, options=options)  # fmt: skip
+                    k = 2 if method == "COT-CFM" else 0
+                    done.append({"task": task, "method": method, "k": k, "steps": steps, "seed": seed,
+                                 "objective": label, "metrics": res})  # fmt: skip
+                    print(json.dumps(done[-1]), flush=True)
+                    objs = list(dict.fromkeys(r["objective"] for r in done))
+                    payload = {"task": task, "steps": steps, "seeds": seeds, "objectives": objs, "runs": done}
+                    path.write_text(json.dumps(payload, indent=1))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="a few hundred steps, one seed, moons only")
@@ -379,9 +467,19 @@ def main() -> None:
     p.add_argument(
         "--k-sweep-gamma", default="auto", help="gamma of the sweep's COT runs ('auto' or a float)"
     )
+    p.add_argument(
+        "--objectives", default="",
+        help="objectives to train for every coupling instead of the main table, e.g. shortcut,meanflow; "
+        "'meanflow@0.5' sets meanflow_equal_fraction (the share of rows with r = t). Written to "
+        "results_<task>_objectives_<steps>.json",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/toy"))
     a = p.parse_args()
     if a.report:
+        print(report(a.out))
+        return
+    if a.objectives:
+        run_objectives(a)
         print(report(a.out))
         return
     torch.set_num_threads(1)

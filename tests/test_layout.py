@@ -58,8 +58,8 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_core_imports_nothing_from_lerobot():
-    files = sorted((SRC / "core").glob("*.py"))
-    assert {f.stem for f in files} >= {"flow", "coupling", "solvers", "condition_coupler", "io"}
+    files = sorted((SRC / "core").rglob("*.py"))
+    assert {f.stem for f in files} >= {"flow", "coupling", "solvers", "condition_coupler", "io", "shortcut", "meanflow"}
     for f in files:
         bad = {m for m in _imports(f) if m.split(".")[0] == "lerobot" or m.startswith("lerobot_cot.") and not m.startswith("lerobot_cot.core")}  # fmt: skip
         assert not bad, f"{f.name} imports {bad}"

@@ -310,7 +310,7 @@ def test_non_finite_loss_is_an_error_with_the_update(tiny_state_ds, cache, monke
     cfg = config_for(tiny_state_ds, coupler_cache_dir=cache)
     policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
     policy.num_updates.fill_(41)
-    monkeypatch.setattr(policy.model, "velocity", lambda t, x, g: torch.full_like(x, float("inf")))
+    monkeypatch.setattr(policy.model, "velocity", lambda t, x, g, s=None: torch.full_like(x, float("inf")))
     with pytest.raises(FloatingPointError, match="non-finite at update 41"):
         policy(real_batch(tiny_state_ds, cfg))
 
@@ -419,18 +419,18 @@ def test_coupling_pool_trains_every_pooled_pair_once_and_optimally(tiny_state_ds
     cfg = config_for(tiny_state_ds, coupler_cache_dir=cache, coupling="ot", coupling_pool=p)
     policy = CotPolicy(cfg, dataset_meta=tiny_state_ds)
     trained, pools = [], []
-    loss_fn, pair = modeling_cot.flow_matching_loss, policy._pair
+    loss_fn, pair = modeling_cot.objective_loss, policy._pair
 
-    def recording_loss(v, x0, x1, **kw):
+    def recording_loss(objective, f, x0, x1, *args, **kw):
         trained.append((x0.detach().clone(), x1.detach().clone()))
-        return loss_fn(v, x0, x1, **kw)
+        return loss_fn(objective, f, x0, x1, *args, **kw)
 
     def recording_pair(batch):
         x0, info = pair(batch)
         pools.append((batch, x0, info))
         return x0, info
 
-    monkeypatch.setattr(modeling_cot, "flow_matching_loss", recording_loss)
+    monkeypatch.setattr(modeling_cot, "objective_loss", recording_loss)
     policy._pair = recording_pair
     batches = training_batches(tiny_state_ds, cfg, batch_size=b)
     incoming, infos = [], []

@@ -19,6 +19,7 @@ from lerobot.optim.schedulers import (
 from lerobot.utils.constants import OBS_STATE
 
 from lerobot_cot.core.coupling import BLOCK_SCALINGS, COUPLINGS, GAMMA_RULES
+from lerobot_cot.core.objectives import OBJECTIVES, TIME_SAMPLINGS, check_objective_sampling
 from lerobot_cot.core.solvers import SOLVERS, check_solver
 from lerobot_cot.policy.rtc import CotRTCConfig, check_rtc_config
 
@@ -34,7 +35,10 @@ _POSITIVE_INTS = (
     "coupling_pool",
     "ode_max_nfe",
     "adaflow_hidden_dim",
+    "shortcut_finest_steps",
 )
+
+SHORTCUT_TARGETS = ("ema", "current")
 
 # The valid range of every checked field, in words: used by the errors and the README's table.
 FIELD_RANGES: dict[str, str] = {
@@ -68,6 +72,16 @@ FIELD_RANGES: dict[str, str] = {
     "optimizer_grad_clip_norm": "a finite float >= 0 (0 = no clipping)",
     "scheduler_warmup_steps": "an integer >= 0",
     "adaflow_eta": "a finite float > 0",
+    "objective": f"one of {list(OBJECTIVES)}",
+    "time_sampling": f"one of {list(TIME_SAMPLINGS)} ('beta' with objective='flow' only)",
+    "shortcut_finest_steps": "a power of two >= 2",
+    "shortcut_bootstrap_fraction": "a float in [0, 1)",
+    "shortcut_target": f"one of {list(SHORTCUT_TARGETS)} ('ema' needs use_ema=true)",
+    "meanflow_equal_fraction": "a float in [0, 1]",
+    "meanflow_time_mean": "a finite float",
+    "meanflow_time_std": "a finite float > 0",
+    "meanflow_loss_power": "a finite float >= 0",
+    "meanflow_loss_eps": "a finite float > 0",
 }
 
 
@@ -169,6 +183,30 @@ class CotConfig(PreTrainedConfig):
             AdamW preset (lerobot-train's ``--optimizer.*`` overrides it).
         scheduler_warmup_steps: Linear warm-up steps of the cosine learning-rate schedule.
 
+    Training objective (docs/configuration.md, "Objectives"):
+        objective: ``flow`` (flow matching: the network is the instantaneous velocity), ``shortcut``
+            (shortcut models, Frans et al. 2024) or ``meanflow`` (MeanFlow, Geng et al. 2025). The last two
+            give the U-Net a second time input, the length ``s`` of the step whose average velocity it
+            predicts (shortcut: the step size ``d``; MeanFlow: the interval ``h = t_end - t``), embedded as
+            ``t`` is (sinusoidal + MLP) and joined to the FiLM conditioning; ``flow`` checkpoints have no
+            such embedding. Any ``coupling`` trains any objective. ``solver=euler`` with
+            ``num_inference_steps=N`` is the objective's own N-step rule (steps of ``1/N``, each asking
+            for the average velocity over ``1/N``); midpoint / rk4 / dopri5 integrate the instantaneous
+            velocity (shortcut at ``s = 1/shortcut_finest_steps``, MeanFlow at ``s = 0``).
+        time_sampling: Where ``objective=flow`` draws its flow times: ``uniform`` (U[0, 1)) or ``beta``
+            (``0.999 (1 - u)``, ``u ~ Beta(1.5, 1)``, pi0's and multi_task_dit's draw in our direction).
+        shortcut_finest_steps: M, the finest step ``1/M`` of a shortcut model (a power of two). Its
+            ``euler`` sampling needs ``num_inference_steps`` a power of two <= M.
+        shortcut_bootstrap_fraction: Share of each batch trained on the self-consistency target (the
+            official 1/8); the rest are flow rows at the finest step.
+        shortcut_target: Weights that make the self-consistency targets: ``ema`` (the official choice)
+            or ``current``.
+        meanflow_equal_fraction: Share of each batch with ``t_end = t`` (plain flow-matching rows).
+        meanflow_time_mean, meanflow_time_std: The logit-normal both interval ends are drawn from (the
+            references' -0.4 / 1.0 with the time axis flipped to ours).
+        meanflow_loss_power, meanflow_loss_eps: The adaptive loss weight ``1 / (e + eps)^power`` of each
+            sample's squared error ``e`` (detached).
+
     AdaFlow baseline (Hu et al., 2024; docs/guide.md):
         adaflow: Add AdaFlow's variance head (a 2-layer MLP on the U-Net's mid-block features) and train
             only it, every flow parameter (and the EMA copy) frozen: ``forward`` returns its Gaussian NLL
@@ -252,6 +290,18 @@ class CotConfig(PreTrainedConfig):
     optimizer_grad_clip_norm: float = 10.0
     scheduler_warmup_steps: int = 500
 
+    # Training objective
+    objective: str = "flow"
+    time_sampling: str = "uniform"
+    shortcut_finest_steps: int = 128
+    shortcut_bootstrap_fraction: float = 0.125
+    shortcut_target: str = "ema"
+    meanflow_equal_fraction: float = 0.75
+    meanflow_time_mean: float = 0.4
+    meanflow_time_std: float = 1.0
+    meanflow_loss_power: float = 1.0
+    meanflow_loss_eps: float = 1e-3
+
     # AdaFlow baseline
     adaflow: bool = False
     adaflow_eta: float = 0.5
@@ -268,6 +318,12 @@ class CotConfig(PreTrainedConfig):
             if not ok:
                 raise ValueError(f"`{name}` must be {FIELD_RANGES[name]}; got {getattr(self, name)!r}.")
         check_solver(self.solver, self.num_inference_steps)
+        check_objective_sampling(self.objective, self.solver, self.num_inference_steps, self.shortcut_finest_steps)
+        if self.adaflow and self.objective != "flow":
+            raise ValueError(
+                f"`adaflow`=true needs objective='flow' (its variance head models the flow's instantaneous "
+                f"velocity); got objective={self.objective!r}."
+            )
         if self.solver == "adaflow" and not self.adaflow:
             raise ValueError(
                 "`solver`='adaflow' needs a trained variance head, and `adaflow`=false builds none: train one "
@@ -330,6 +386,25 @@ class CotConfig(PreTrainedConfig):
                 "scheduler_warmup_steps": isinstance(self.scheduler_warmup_steps, int)
                 and self.scheduler_warmup_steps >= 0,
                 "adaflow_eta": finite_pos(self.adaflow_eta),
+                "objective": self.objective in OBJECTIVES,
+                "time_sampling": self.time_sampling in TIME_SAMPLINGS
+                and (self.time_sampling == "uniform" or self.objective == "flow"),
+                "shortcut_finest_steps": pos_int(self.shortcut_finest_steps)
+                and self.shortcut_finest_steps >= 2
+                and not self.shortcut_finest_steps & (self.shortcut_finest_steps - 1),
+                "shortcut_bootstrap_fraction": isinstance(self.shortcut_bootstrap_fraction, int | float)
+                and 0 <= self.shortcut_bootstrap_fraction < 1,
+                "shortcut_target": self.shortcut_target in SHORTCUT_TARGETS
+                and (self.shortcut_target == "current" or self.use_ema or self.objective != "shortcut"),
+                "meanflow_equal_fraction": isinstance(self.meanflow_equal_fraction, int | float)
+                and 0 <= self.meanflow_equal_fraction <= 1,
+                "meanflow_time_mean": isinstance(self.meanflow_time_mean, int | float)
+                and math.isfinite(self.meanflow_time_mean),
+                "meanflow_time_std": finite_pos(self.meanflow_time_std),
+                "meanflow_loss_power": isinstance(self.meanflow_loss_power, int | float)
+                and math.isfinite(self.meanflow_loss_power)
+                and self.meanflow_loss_power >= 0,
+                "meanflow_loss_eps": finite_pos(self.meanflow_loss_eps),
             }
         )
         return checks

@@ -21,7 +21,11 @@ import einops
 import torch
 from huggingface_hub.constants import CONFIG_NAME, SAFETENSORS_SINGLE_FILE
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d, DiffusionRgbEncoder
+from lerobot.policies.diffusion.modeling_diffusion import (
+    DiffusionConditionalUnet1d,
+    DiffusionRgbEncoder,
+    DiffusionSinusoidalPosEmb,
+)
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
@@ -31,8 +35,8 @@ from safetensors.torch import load_file, save_file, save_model
 from torch import Tensor, nn
 
 from lerobot_cot.core.coupling import couple
-from lerobot_cot.core.flow import flow_matching_loss, interpolate, sample_time
 from lerobot_cot.core.io import atomic_write
+from lerobot_cot.core.objectives import objective_loss, sampling_step
 from lerobot_cot.core.pool import CouplingPool
 from lerobot_cot.core.solvers import integrate
 from lerobot_cot.eval.settings import read_eval_metrics
@@ -88,7 +92,18 @@ class CotModel(nn.Module):
                 cond_dim += self.rgb_encoder.feature_dim * n_cam
         if config.env_state_feature is not None:
             cond_dim += config.env_state_feature.shape[0]
-        self.unet = DiffusionConditionalUnet1d(dcfg, global_cond_dim=cond_dim * config.n_obs_steps)
+        # objective != "flow": the second time input s (a step length), embedded as LeRobot's U-Net embeds
+        # t and joined to the FiLM conditioning (MP1 adds it to t's embedding; a concatenation feeds the
+        # same FiLM layers and keeps LeRobot's U-Net as it is). Flow checkpoints have no such module.
+        self.step_encoder: nn.Module | None = None
+        extra = 0
+        if config.objective != "flow":
+            d = config.time_embed_dim
+            self.step_encoder = nn.Sequential(
+                DiffusionSinusoidalPosEmb(d), nn.Linear(d, d * 4), nn.Mish(), nn.Linear(d * 4, d)
+            )
+            extra = d
+        self.unet = DiffusionConditionalUnet1d(dcfg, global_cond_dim=cond_dim * config.n_obs_steps + extra)
 
     def encode(self, batch: dict[str, Tensor]) -> Tensor:
         """Global conditioning (B, cond_dim * n_obs_steps) from observations with history."""
@@ -109,8 +124,20 @@ class CotModel(nn.Module):
             feats.append(batch[OBS_ENV_STATE])
         return torch.cat(feats, dim=-1).flatten(1)
 
-    def velocity(self, t: Tensor, x: Tensor, global_cond: Tensor) -> Tensor:
-        """``v(t, x | o)`` for flow times ``t`` (B,) in [0, 1] and chunks ``x`` (B, horizon, action_dim)."""
+    def velocity(self, t: Tensor, x: Tensor, global_cond: Tensor, s: Tensor | None = None) -> Tensor:
+        """``v(t, x | o)`` for flow times ``t`` (B,) in [0, 1] and chunks ``x`` (B, horizon, action_dim).
+
+        ``s`` (B,): the second time input of ``objective`` shortcut / meanflow (the step length whose
+        average velocity is asked for); required by those, refused by ``flow``.
+        """
+        if (s is None) != (self.step_encoder is None):
+            raise ValueError(
+                f"objective={self.config.objective!r}: the second time input s must be "
+                f"{'given' if s is None else 'None'}."
+            )
+        if s is not None:
+            # scaled as t is: the sinusoidal frequencies were made for integer diffusion steps
+            global_cond = torch.cat([global_cond, self.step_encoder(s * self.config.time_scale)], dim=-1)
         unet = self.unet
         if self.config.compile_unet and not self.training:
             # kept outside the module tree, so state_dict keys and checkpoints are unchanged
@@ -141,7 +168,9 @@ class CotModel(nn.Module):
         if cfg.solver == "adaflow":  # per-sample Euler steps sized by the policy's head (policy/adaflow.py)
             x, per_sample = adaflow_sample(self, self.__dict__.get("variance_head"), global_cond, noise)
             return (x.clamp(-1, 1) if cfg.clip_actions else x), per_sample.double().mean().item()
-        velocity = lambda t, x: self.velocity(t, x, global_cond)  # noqa: E731
+        s_value = sampling_step(cfg.objective, cfg.solver, cfg.num_inference_steps, cfg.shortcut_finest_steps)
+        s = None if s_value is None else noise.new_full((noise.shape[0],), s_value)
+        velocity = lambda t, x: self.velocity(t, x, global_cond, s)  # noqa: E731
         if guidance is not None:
             velocity = guidance(velocity)
         x, nfe = integrate(
@@ -154,6 +183,15 @@ class CotModel(nn.Module):
             max_nfe=cfg.ode_max_nfe,
         )
         return (x.clamp(-1, 1) if cfg.clip_actions else x), nfe
+
+
+def network_fn(model: CotModel, global_cond: Tensor) -> Any:
+    """The network as core/objectives calls it, ``f(x, t, s)``; ``x`` of n rows is the batch's first n."""
+
+    def f(x: Tensor, t: Tensor, s: Tensor | None) -> Tensor:
+        return model.velocity(t, x, global_cond[: x.shape[0]], s)
+
+    return f
 
 
 def ema_decay(config: CotConfig, num_updates: int) -> float:
@@ -474,18 +512,35 @@ class CotPolicy(PreTrainedPolicy):
                 info["pooled"] = 0.0
         x1 = batch[ACTION]
         global_cond = self.model.encode(batch)
-        t = sample_time(x1.shape[0], x1.device)
-        v = self.model.velocity(t, interpolate(x0, x1, t), global_cond)
         mask = None
         if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
             mask = ~batch["action_is_pad"]
-        loss = flow_matching_loss(v, x0, x1, mask=mask, reduction=reduction)
+        out = objective_loss(cfg.objective, network_fn(self.model, global_cond), x0, x1, mask,
+                             **self._objective_options(batch))  # fmt: skip
+        info.update(out.info)
+        loss = out.losses if reduction == "none" else out.losses.mean()
         if not bool(torch.isfinite(loss).all()):
             raise FloatingPointError(
                 f"the loss became non-finite at update {int(self.num_updates)}; lower optimizer_lr or check "
                 "the data. No checkpoint is written from a non-finite loss."
             )
         return loss, info
+
+    def _objective_options(self, batch: dict[str, Tensor]) -> dict[str, Any]:
+        """The keyword arguments of ``config.objective``'s loss (core/objectives)."""
+        cfg = self.config
+        if cfg.objective == "flow":
+            return {"time_sampling": cfg.time_sampling}
+        if cfg.objective == "meanflow":
+            return {"equal_fraction": cfg.meanflow_equal_fraction, "time_mean": cfg.meanflow_time_mean,
+                    "time_std": cfg.meanflow_time_std, "loss_power": cfg.meanflow_loss_power,
+                    "loss_eps": cfg.meanflow_loss_eps}  # fmt: skip
+        target_f = None  # the current weights
+        if cfg.shortcut_target == "ema" and self.ema_model is not None:
+            with torch.no_grad():
+                target_f = network_fn(self.ema_model, self.ema_model.encode(batch))
+        return {"target_f": target_f, "finest_steps": cfg.shortcut_finest_steps,
+                "bootstrap_fraction": cfg.shortcut_bootstrap_fraction}  # fmt: skip
 
     def _pair(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Noise paired with ``batch[ACTION]`` by ``config.coupling``, and the coupling's statistics.
@@ -632,6 +687,7 @@ def card_section(config: CotConfig, train_cfg: Any | None = None) -> str:
     c = config
     settings = {
         "coupling": c.coupling,
+        "objective": c.objective,
         "gamma": c.gamma,
         "gamma_ratio": c.gamma_ratio,
         "gamma_rule": c.gamma_rule,

@@ -78,6 +78,11 @@ def check_rtc_config(config: Any) -> None:
     rtc = config.rtc_config
     if rtc is None or not rtc.enabled:
         return
+    if getattr(config, "objective", "flow") != "flow":
+        raise ValueError(
+            f"Real-Time Chunking supports objective='flow' only (its guidance reads the network as the "
+            f"instantaneous velocity); this checkpoint has objective={config.objective!r}: run it in sync mode."
+        )
     if config.solver not in RTC_SOLVERS:
         why = {
             "dopri5": "it is adaptive: its steps are not known in advance and its error control fights the "
