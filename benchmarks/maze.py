@@ -11,6 +11,7 @@ themselves, ``maze_paths.npz``, stay in ``--work``). Demonstrations and finished
 
     python benchmarks/maze.py --steps 2000 --out benchmarks/results/maze
     python benchmarks/maze.py --methods cot --num-clusters 1 --out ...   # a num_clusters ablation
+    python benchmarks/maze.py --objective shortcut --grid euler:1,euler:2 --out ...   # another objective
     python benchmarks/maze.py --quick --work /tmp/mq/work --out /tmp/mq/out   # a test runs this
 """
 
@@ -42,6 +43,8 @@ def main() -> None:
     p.add_argument("--grid", default="euler:1,euler:2,euler:5")
     p.add_argument("--eval-seed", type=int, default=0)
     p.add_argument("--num-clusters", type=int, default=None, help="override the config's 16 (an ablation)")
+    p.add_argument("--objective", default="flow", choices=("flow", "shortcut", "meanflow"),
+                   help="--policy.objective of every method's run (named in its folder when not flow)")  # fmt: skip
     p.add_argument("--parallel", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "maze_bench")
@@ -58,8 +61,11 @@ def main() -> None:
         a.steps, a.episodes, a.rollouts = 3, 6, 2
         extra, eval_extra = SMALL, ["--episode-length=40"]
     tag = f"s{a.seed}" + (f"_K{a.num_clusters}" if a.num_clusters is not None else "")
+    tag += f"_{a.objective}" if a.objective != "flow" else ""
     if a.num_clusters is not None:
         extra = [*extra, f"--policy.num_clusters={a.num_clusters}"]
+    if a.objective != "flow":
+        extra = [*extra, f"--policy.objective={a.objective}"]
     demos = a.work / "demos"
     info = demos / "meta" / "info.json"
     if info.is_file() and json.loads(info.read_text())["total_episodes"] != a.episodes:

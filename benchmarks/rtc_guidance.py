@@ -5,11 +5,13 @@ observation, take its actions from ``delay`` on as the previous chunk's left-ove
 has to execute), and sample the next chunk with new noise from the same observation, guided towards that
 left-over. Reports the largest error on the ``delay`` frozen actions (normalised units) without guidance,
 with LeRobot's weight (pi0's formula capped at ``max_guidance_weight``, 10 by default) and with this
-policy's ``min(max_guidance_weight, 1 / (1 - t))``, at euler 1, midpoint 2 and euler 4, over
-``--trials`` noise draws.
+policy's ``min(max_guidance_weight, 1 / (1 - t))``, at euler 1, midpoint 2 and euler 4 (``--samplers``),
+over ``--trials`` noise draws. Above NFE = ``--max-guidance-weight`` the cap binds at the last
+evaluations, which need a weight of NFE, and this policy's weight misses the prefix too.
 
     python benchmarks/rtc_guidance.py --checkpoint <maze checkpoint> --out benchmarks/results/rtc_rollout
     python benchmarks/rtc_guidance.py --random
+    python benchmarks/rtc_guidance.py --random --samplers euler:10,euler:16,midpoint:12
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ def load_policy(args: argparse.Namespace):
         policy = CotPolicy(cfg)
     else:
         policy = CotPolicy.from_pretrained(args.checkpoint)
-    policy.config.rtc_config = RTCConfig(execution_horizon=args.execution_horizon)
+    policy.config.rtc_config = RTCConfig(execution_horizon=args.execution_horizon,
+                                         max_guidance_weight=args.max_guidance_weight)  # fmt: skip
     policy.init_rtc_processor()
     return policy.eval()
 
@@ -59,6 +62,8 @@ def main() -> None:
     p.add_argument("--delay", type=int, default=3, help="frozen actions (RTC's inference_delay)")
     p.add_argument("--execution-horizon", type=int, default=10)
     p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--samplers", default="euler:1,midpoint:2,euler:4", help="solver:NFE, comma-separated")
+    p.add_argument("--max-guidance-weight", type=float, default=10.0, help="RTC's cap (LeRobot's default 10)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
     if not (a.random or a.checkpoint):
@@ -70,7 +75,8 @@ def main() -> None:
     state = {"observation.state": torch.zeros(1, cfg.robot_state_feature.shape[0])}
     ours = rtc.guidance_weight
     rows = []
-    for solver, nfe in (("euler", 1), ("midpoint", 2), ("euler", 4)):
+    samplers = [(name, int(n)) for name, n in (item.split(":") for item in a.samplers.split(","))]
+    for solver, nfe in samplers:
         cfg.solver, cfg.num_inference_steps = solver, nfe
         errs = {"none": [], "lerobot": [], "ours": []}
         for trial in range(a.trials):
@@ -91,10 +97,11 @@ def main() -> None:
         row = {"solver": solver, "nfe": nfe, **{f"max_err_{k}": max(v) for k, v in errs.items()},
                **{f"mean_err_{k}": sum(v) / len(v) for k, v in errs.items()}}  # fmt: skip
         rows.append(row)
+    cap = a.max_guidance_weight
     lines = [f"Frozen-prefix error (max |a - prefix| over the {a.delay} frozen actions, normalised; mean / max "
              f"over {a.trials} noise draws), execution_horizon {a.execution_horizon}, "
              f"{'random tiny policy' if a.random else 'checkpoint'}:", "",
-             "| sampler | no guidance | LeRobot's weight (pi0 formula, cap 10) | min(10, 1 / (1 - t)) |",
+             f"| sampler | no guidance | LeRobot's weight (pi0 formula, cap {cap:g}) | min({cap:g}, 1 / (1 - t)) |",
              "| --- | --- | --- | --- |"]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['solver']} {r['nfe']} | " + " | ".join(

@@ -71,6 +71,25 @@ def test_each_sample_takes_its_own_steps_and_done_samples_are_not_evaluated():
     torch.testing.assert_close(x, torch.ones(3, 2, 1))
 
 
+def test_the_step_size_follows_sigma_along_the_path():
+    """sigma is asked for at every step, at the sample's current (t, x): here it changes at t = 0.5, so
+    sample 0 steps 0.25, 0.25, 0.5 and sample 1 steps 0.5, 0.25, 0.25 (a size fixed at t = 0 would take
+    four steps and two)."""
+    eta, calls = 0.5, []
+
+    def step(t, x, index):
+        calls.append((index.tolist(), t.tolist()))
+        early = torch.tensor([0.25, 0.5])[index]  # the step each sample asks for before t = 0.5
+        late = torch.tensor([1.0, 0.25])[index]
+        h = torch.where(t < 0.5, early, late)
+        return torch.ones_like(x), torch.log(eta / h)  # eta / sigma = h
+
+    x, nfe = adaptive_euler(step, torch.zeros(2, 3, 1), eta=eta, max_steps=8)
+    assert nfe.tolist() == [3, 3]
+    assert calls == [([0, 1], [0.0, 0.0]), ([0, 1], [0.25, 0.5]), ([0, 1], [0.5, 0.75])]
+    torch.testing.assert_close(x, torch.ones(2, 3, 1))
+
+
 def test_step_size_rule():
     t = torch.tensor([0.0, 0.0, 0.9])
     h = adaflow_step_size(torch.log(torch.tensor([0.25, 10.0, 0.01])), t, eta=0.5, max_steps=4)
@@ -312,6 +331,32 @@ def test_nfe_counter_reports_the_mean_per_sample(cfm):
         assert counter.per_chunk() == counter.calls_per_chunk() == 2.0
     finally:
         counter.close()
+
+
+def test_each_still_integrating_sample_keeps_its_own_observation(cfm):
+    """When some samples have reached t = 1, the next network call evaluates the others only: each must
+    get its own row of the conditioning, so every sample's chunk is the one it gets when sampled alone."""
+    path, cfg = cfm
+    policy = _load(path, *ADAFLOW)
+    _force_head(policy, 0.0)
+    batch = {k: v for k, v in random_batch(cfg, batch_size=4, seed=5).items() if k.startswith("observation")}
+    noise = torch.randn(4, cfg.horizon, 2, generator=torch.Generator().manual_seed(6))
+    model = policy.ema_model
+    with torch.no_grad():
+        _, f0 = velocity_and_features(model, torch.zeros(4), noise, model.encode(policy._with_history(batch)))
+    done_first = f0[[0, 2]]  # samples 0 and 2 take one step, 1 and 3 two: the rest is not a prefix of the batch
+
+    def head(f):
+        near = (torch.cdist(f, done_first).min(-1).values < 1e-3 * done_first.norm(dim=-1).min()).float()
+        return 40.0 * (0.5 - near)  # log sigma -20 (one step of h = 1) on samples 0 and 2, else +20
+
+    policy.variance_head.forward = head
+    together = policy.predict_action_chunk(batch, noise=noise)
+    assert policy.last_nfe == 1.5
+    for i in range(4):
+        alone = policy.predict_action_chunk({k: v[i : i + 1] for k, v in batch.items()}, noise=noise[i : i + 1])
+        assert policy.last_nfe == (1.0 if i in (0, 2) else 2.0)
+        torch.testing.assert_close(together[i : i + 1], alone, atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.slow  # fits a coupler and trains two policies

@@ -63,3 +63,35 @@ def test_the_decorator_keeps_bugs_loud(monkeypatch, capsys):
     monkeypatch.setenv("LEROBOT_COT_TRACEBACK", "1")
     with pytest.raises(FileExistsError):
         user_error()
+
+
+ADROIT_NOTICE = "reward functions were updated"  # Gymnasium-Robotics' notice about its Adroit hand envs
+
+
+def test_only_the_adroit_notice_is_dropped(monkeypatch):
+    farama = pytest.importorskip("farama_notifications")
+    from lerobot_cot.cli import one_line_errors
+
+    adroit = "AdroitHandDoorDense-v1 environment's reward functions were updated in v1.2.1 ..."
+    fake = {"gymnasium_robotics": {"1.4.2": adroit, "9.9.9": "another notice"}, "gymnasium": {"1.4.2": adroit}}
+    monkeypatch.setattr(farama, "notifications", fake)
+    one_line_errors("prog")(lambda: None)()  # every console script runs through this wrapper
+    # the Adroit entry of gymnasium_robotics goes; its other notices and other packages' stay
+    assert fake == {"gymnasium_robotics": {"9.9.9": "another notice"}, "gymnasium": {"1.4.2": adroit}}
+
+
+@pytest.mark.slow
+def test_a_maze_tool_prints_no_adroit_notice(tmp_path):
+    import sys
+
+    pytest.importorskip("gymnasium_robotics")
+    env = offline_env(tmp_path)
+    plain = subprocess.run([sys.executable, "-c", "import gymnasium_robotics"], env=env, capture_output=True,
+                           text=True, timeout=120)  # fmt: skip
+    if ADROIT_NOTICE not in plain.stderr:
+        pytest.skip("this gymnasium-robotics prints no Adroit notice on import")
+    proc = subprocess.run([str(BIN / "lerobot-cot-maze-demos"), str(tmp_path / "d"), "--episodes", "1"], env=env,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "wrote 1 episodes" in proc.stdout  # it did import gymnasium-robotics: it built the maze
+    assert ADROIT_NOTICE not in proc.stderr and "Adroit" not in proc.stderr

@@ -126,6 +126,39 @@ def test_rtc_rollout_refuses_dopri5_with_one_line(checkpoint):
     assert "solver='dopri5' is refused" in proc.stdout + proc.stderr
 
 
+@pytest.fixture(scope="module")
+def meanflow_checkpoint(checkpoint):
+    """The same demonstrations, trained with objective=meanflow (a second time input in the U-Net)."""
+    tmp, env, _ = checkpoint
+    run(
+        [
+            str(BIN / "lerobot-train"), "--policy.type=cot", "--policy.objective=meanflow",
+            "--policy.coupling=independent", "--dataset.repo_id=local/pointmaze_two_routes",
+            f"--dataset.root={tmp / 'demos'}", "--policy.push_to_hub=false", "--policy.device=cpu",
+            "--wandb.enable=false", "--steps=4", "--batch_size=8", "--save_freq=4", "--num_workers=0",
+            f"--output_dir={tmp / 'out_meanflow'}", *SMALL_ARGS,
+        ],
+        env,
+    )  # fmt: skip
+    return tmp, env, tmp / "out_meanflow" / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_sync_rollout_runs_a_meanflow_checkpoint_at_one_step_and_rtc_refuses_it(meanflow_checkpoint):
+    tmp, env, ckpt = meanflow_checkpoint
+    out, actions, summary = rollout(tmp, env, ckpt, "sync_meanflow", "--inference.type=sync",
+                                    "--policy.solver=euler", "--policy.num_inference_steps=1")  # fmt: skip
+    assert "Rollout finished" in out
+    check_actions_per_tick(actions, summary)
+    proc = subprocess.run(
+        [str(BIN / "lerobot-rollout"), "--strategy.type=base", "--robot.type=cot_sim_pointmaze",
+         f"--policy.path={ckpt}", "--policy.device=cpu", "--policy.solver=euler", "--inference.type=rtc",
+         "--duration=1", "--return_to_initial_position=false"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "Real-Time Chunking supports objective='flow' only" in proc.stdout + proc.stderr
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

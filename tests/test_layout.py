@@ -65,6 +65,56 @@ def test_core_imports_nothing_from_lerobot():
         assert not bad, f"{f.name} imports {bad}"
 
 
+# core <- policy / envs / data <- eval / robots / deploy: a module imports only from its own layer or below
+LAYERS = {"core": 0, "policy": 1, "envs": 1, "data": 1, "eval": 2, "robots": 2, "deploy": 2}
+
+
+def _absolute_imports(path: Path, src: Path) -> set[str]:
+    """Every module ``path`` (under the package folder ``src``) imports, function-level imports too,
+    relative ones made absolute."""
+    package = ["lerobot_cot", *path.relative_to(src).parent.parts]
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            module = ".".join([*base, *([node.module] if node.module else [])])
+            names |= {module} if node.module else {f"{module}.{a.name}" for a in node.names}
+    return names
+
+
+def layer_violations(src: Path) -> list[str]:
+    """``file imports module`` for each import of a higher layer (or of any layer, from cli.py)."""
+    bad = []
+    for f in sorted(src.rglob("*.py")):
+        parts = f.relative_to(src).parts
+        if len(parts) == 1 and f.name != "cli.py":
+            continue  # the package's __init__ registers everything; it is the top
+        own = LAYERS[parts[0]] if len(parts) > 1 else -1  # cli.py: below every layer
+        for module in _absolute_imports(f, src):
+            sub = module.split(".")
+            if sub[0] == "lerobot_cot" and len(sub) > 1 and sub[1] in LAYERS and LAYERS[sub[1]] > own:
+                bad.append(f"{f.relative_to(src)} imports {module}")
+    return bad
+
+
+def test_layers_import_downwards_only(tmp_path):
+    assert layer_violations(SRC) == []
+    # the check sees a function-level import and a relative one (what policy and envs once had)
+    fake = tmp_path / "lerobot_cot"
+    for rel, text in {"policy/m.py": "def f():\n    from lerobot_cot.eval.settings import x\n",
+                      "envs/pointmaze/d.py": "from ...eval import plots\n", "eval/ok.py": "from ..policy import m\n",
+                      "cli.py": "import lerobot_cot.core.io\n"}.items():  # fmt: skip
+        (fake / rel).parent.mkdir(parents=True, exist_ok=True)
+        (fake / rel).write_text(text)
+    assert layer_violations(fake) == [
+        "cli.py imports lerobot_cot.core.io",
+        "envs/pointmaze/d.py imports lerobot_cot.eval",
+        "policy/m.py imports lerobot_cot.eval.settings",
+    ]
+
+
 def test_no_module_imports_another_modules_private_names():
     for f in SRC.rglob("*.py"):
         for node in ast.walk(ast.parse(f.read_text())):

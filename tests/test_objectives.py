@@ -306,3 +306,11 @@ def test_two_process_training_with_meanflow(tmp_path):
     assert re.search(r"Effective batch size: 4 x 2\b.*= 8\b", out), out[-2000:]
     assert re.search(r"step:2 .*mse:\d", out), out[-3000:]
     assert (tmp_path / "out" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").exists()
+
+
+def test_the_hub_card_names_the_objective():
+    from lerobot_cot.policy.modeling_cot import card_section
+
+    text = card_section(tiny_config(image_hw=None, coupling="independent", objective="shortcut"))
+    assert "| `objective` | `shortcut` |" in text
+    assert "| `objective` | `flow` |" in card_section(tiny_config(image_hw=None, coupling="independent"))

@@ -1,4 +1,5 @@
-"""The coupling pool (core/pool.py) on tensors alone: FIFO bookkeeping, permutations, optimality."""
+"""The coupling pool (core/pool.py) on tensors alone: FIFO bookkeeping, permutations that keep each
+sample's observation with its action, the shuffle across incoming batches, optimality."""
 
 import pytest
 import torch
@@ -32,13 +33,17 @@ class Pairer:
         return res.x0, info
 
 
-def run_pool(size: int, b: int, steps: int, coupling: str = "independent", sizes=None):
+def run_pool(size: int, b: int, steps: int, coupling: str = "independent", sizes=None, incoming=None):
+    """``steps`` calls of a pool of ``size``; the batches handed in are appended to ``incoming``."""
     gen = torch.Generator().manual_seed(1)
     pool, pair = CouplingPool(size, generator=torch.Generator().manual_seed(2)), Pairer(coupling)
     outs, start = [], 0
     for step in range(steps):
         n = sizes[step] if sizes else b
-        outs.append(pool.step(make_batch(n, start, gen), pair))
+        batch = make_batch(n, start, gen)
+        if incoming is not None:
+            incoming.append(batch)
+        outs.append(pool.step(batch, pair))
         start += n
     return outs, pair, pool
 
@@ -49,7 +54,10 @@ def sorted_rows(x: torch.Tensor) -> torch.Tensor:
 
 @pytest.mark.parametrize("size,b", [(2, 5), (3, 4), (4, 1)])
 def test_each_pool_is_trained_once_as_a_permutation(size, b):
-    outs, pair, pool = run_pool(size, b, steps=3 * size)
+    incoming = []
+    outs, pair, pool = run_pool(size, b, steps=3 * size, incoming=incoming)
+    # what was handed in, by sample index (the indices count up from 0)
+    given = {k: torch.cat([batch[k] for batch in incoming]) for k in incoming[0]}
     # warm-up: nothing until the first pool is complete, then one batch per call
     assert outs[: size - 1] == [None] * (size - 1) and all(o is not None for o in outs[size - 1 :])
     assert len(pair.calls) == 3 and pool.collected == 0 and pool.ready == size - 1
@@ -68,9 +76,27 @@ def test_each_pool_is_trained_once_as_a_permutation(size, b):
         for o in consumed:
             # each pair keeps its own observation, and the noise the coupling gave that sample
             assert torch.equal(o.batch["obs"], o.batch["index"][:, None].double() * 10 + torch.arange(3))
+            # ... with its own action: every key of a sample is cut with the same rows
+            assert torch.equal(o.batch["index"], call["pool"]["index"][o.rows])
+            for k in ("obs", "action"):
+                assert torch.equal(o.batch[k], given[k][o.batch["index"]]), k
             assert torch.equal(o.batch["action"], call["pool"]["action"][o.rows])
             assert torch.equal(o.x0, call["x0"][o.rows])
             assert o.info == call["info"]  # the statistics are the pool's coupling's
+
+
+def test_training_batches_are_shuffled_across_the_incoming_ones():
+    """Each training batch is a uniform draw of its pool: over many pools, every (incoming batch,
+    training batch) cell holds about B / P of the incoming batch's B samples."""
+    size, b, pools = 4, 8, 100
+    outs, _, _ = run_pool(size, b, steps=pools * size + size - 1)
+    counts = torch.zeros(size, size)
+    for p in range(pools):
+        for j, o in enumerate(outs[(p + 1) * size - 1 : (p + 2) * size - 1]):
+            source = (o.batch["index"] - p * size * b) // b  # which incoming batch of the pool
+            counts[:, j] += torch.bincount(source, minlength=size)
+    expected = pools * b / size  # 200; binomial-like spread of about 12
+    assert ((counts - expected).abs() < 50).all(), counts
 
 
 def lsa_cost(cost: torch.Tensor) -> float:

@@ -1,5 +1,5 @@
 """Command-line helpers: config errors that name the field, one-line errors of the console scripts,
-and optional dependencies that name their extra.
+optional dependencies that name their extra, and one third-party import notice kept off the scripts.
 
 draccus turns the ValueError that ``CotConfig.__post_init__`` (or ``PointMazeEnvConfig``'s) raises into
 "Couldn't instantiate class CotConfig using the given arguments." and drops its message.
@@ -70,13 +70,32 @@ def make_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return argparse.ArgumentParser(prog=prog, description=description)
 
 
+def quiet_adroit_notice() -> None:
+    """Drop Gymnasium-Robotics' notice about the Adroit hand envs' reward functions before it is imported.
+
+    gymnasium-robotics 1.2.1-1.4.2 print it to stderr on import (from ``farama_notifications``), and the
+    maze tools import it for PointMaze, so every run printed a notice about envs it never builds. Only
+    that one entry is removed, and only in this process; other notices and every warning stay as they are.
+    """
+    try:
+        from farama_notifications import notifications
+    except ImportError:  # not installed: gymnasium-robotics prints nothing either
+        return
+    by_version = notifications.get("gymnasium_robotics")
+    if isinstance(by_version, dict):
+        for version in [v for v, text in by_version.items() if "Adroit" in str(text) and "reward" in str(text)]:
+            del by_version[version]
+
+
 def one_line_errors(prog: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Decorate a console script's ``main``: a user error prints ``<prog>: error: <message>`` on one line
-    and exits with status 2 (as argparse does); ``LEROBOT_COT_TRACEBACK=1`` shows the traceback instead."""
+    and exits with status 2 (as argparse does); ``LEROBOT_COT_TRACEBACK=1`` shows the traceback instead.
+    The script also runs without Gymnasium-Robotics' Adroit notice (:func:`quiet_adroit_notice`)."""
 
     def wrap(main: Callable[..., Any]) -> Callable[..., Any]:
         @functools.wraps(main)
         def run(*args: Any, **kwargs: Any) -> Any:
+            quiet_adroit_notice()  # every console script of this package: the notice is not ours to show
             try:
                 return main(*args, **kwargs)
             except USER_ERRORS as e:

@@ -14,6 +14,16 @@ hesitating between the routes), per rollout. Writes ``maze_eval.json`` (summary)
 rollouts blue, failed ones red).
 
     lerobot-cot-maze-eval outputs/train/maze_cot/checkpoints/last/pretrained_model --out outputs/maze_eval
+
+``--env maze2d`` (with ``--maze``, ``--start-cell``, ``--goal-cell`` as ``--env.type=maze2d`` takes them;
+by default the env and cells the checkpoint's ``train_config.json`` records) evaluates on D4RL's mazes
+and adds, per setting, from the same classifier as the demonstrations
+(:mod:`lerobot_cot.envs.maze2d.routes`): the route histogram of the rollouts, the number of routes used
+and the entropy of the split (beside the demonstrations', with ``--demos DEMO_DIR``), the first chunk's
+route pick (its histogram; "picks a route" = the chunk reached one route's own cells), and the wall
+contacts per rollout. Its plots colour each path by its route (failed ones dashed).
+
+    lerobot-cot-maze-eval CKPT --env maze2d --maze large --start-cell 1,8 --demos DEMO_DIR --out DIR
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_cot.cli import make_parser, one_line_errors
+from lerobot_cot.envs.maze2d.maps import parse_cell
 from lerobot_cot.eval.plots import plot_paths
 from lerobot_cot.eval.settings import (
     checked_env_config,
@@ -106,8 +117,13 @@ def evaluate_checkpoint(
     device: str = "cpu",
     label: str | None = None,
     env_overrides: dict | None = None,
+    env_type: str = "pointmaze",
+    demos: Path | None = None,
 ) -> dict:
-    """Success rate and TV of one checkpoint per setting of ``grid``; keeps the paths for the plot."""
+    """Success rate and TV of one checkpoint per setting of ``grid``; keeps the paths for the plot.
+
+    ``env_type="maze2d"`` adds the route metrics (see the module docstring); ``demos`` (a maze2d
+    demonstration folder) adds its route split for comparison."""
     from lerobot.envs.factory import make_env, make_env_config
     from lerobot.utils.random_utils import set_seed
 
@@ -122,7 +138,11 @@ def evaluate_checkpoint(
     settings = parse_grid(grid, "cot")
     if n_rollouts < 1 or batch_size < 1:
         raise ValueError("--rollouts and --batch-size must be >= 1")
-    env_cfg = checked_env_config(cfg, make_env_config("pointmaze", **(env_overrides or {})), path)
+    if env_type not in ENV_TYPES:
+        raise ValueError(f"--env must be one of {list(ENV_TYPES)}, got {env_type!r}")
+    env_cfg = checked_env_config(cfg, make_env_config(env_type, **(env_overrides or {})), path)
+    routes = maze2d_routes(env_cfg) if env_type == "maze2d" else None
+    reference = demo_reference(demos, env_cfg) if demos is not None and routes is not None else None
     policy, pre, post, env_pre, env_post = load_for_eval(cfg, path, env_cfg, device)
     envs = make_env(env_cfg, n_envs=min(batch_size, n_rollouts), use_async_envs=False)
     env = next(iter(next(iter(envs.values())).values()))
@@ -134,7 +154,12 @@ def evaluate_checkpoint(
         # The first chunk runs open loop for n_action_steps from the one start: where the sampler's
         # averaging shows before feedback can break the tie between the routes.
         first = [p[: cfg.n_action_steps + 1] for p in paths]
-        routed = np.array([abs(f[-1, 1] - f[0, 1]) > ROUTE_COMMIT_M for f in first])
+        if routes is None:
+            routed = np.array([abs(f[-1, 1] - f[0, 1]) > ROUTE_COMMIT_M for f in first])
+            extra = {}
+        else:
+            extra = route_metrics(routes, paths, first)
+            routed = np.array([r >= 0 for r in extra["first_chunk_route_labels"]])
         steps, stalled = closed_loop_costs(paths, env_cfg.fps)
         to_goal = steps[ok]
         return {
@@ -151,24 +176,104 @@ def evaluate_checkpoint(
             "stalled_steps_sem": sem(stalled.astype(np.float64)),
             "paths": paths,
             "successes": ok.tolist(),
+            **extra,
         }
 
     def describe(r: dict) -> str:
-        return (
+        text = (
             f"success {r['success_rate']:.2f} TV {r['trajectory_variance']:.3f} ({r['n_successful']}/"
             f"{n_rollouts} successful) first chunk: routed {r['first_chunk_routed']:.2f} "
             f"TV {r['first_chunk_tv']:.3f}; steps to goal {r['steps_to_goal']:.1f}, stalled {r['stalled_steps']:.1f}"
         )
+        if routes is not None:
+            split = ", ".join(f"{k} {v}" for k, v in r["route_counts"].items())
+            text += (
+                f"; routes {split} ({r['routes_used']} used, {r['route_entropy_bits']:.2f} bits); "
+                f"wall contacts {r['wall_contacts']:.1f}"
+            )
+        return text
 
     rows = run_settings(policy, settings, evaluate, label or str(path), describe, envs)
-    return {
+    out = {
         "label": label or default_label(path),
         "path": portable_path(path),
         "coupling": cfg.coupling,
         "seed": seed,
+        "env": env_type,
         "layout": env_cfg.task,
         "n_action_steps": cfg.n_action_steps,
         "results": rows,
+    }
+    if routes is not None:
+        out.update(
+            maze=env_cfg.maze,
+            start_cell=list(env_cfg.start),
+            goal_cell=list(env_cfg.goal),
+            routes=routes.names,
+            demonstrations=reference,
+        )
+    return out
+
+
+ENV_TYPES = ("pointmaze", "maze2d")
+
+
+def trained_env(path: Path) -> tuple[str, dict] | None:
+    """(env type, its maze2d cells) that ``lerobot-train --env.type=...`` recorded in the checkpoint's
+    ``train_config.json``; None when it names no env of this package (or there is no such file)."""
+    f = Path(path) / "train_config.json"
+    env = (json.loads(f.read_text()).get("env") or {}) if f.is_file() else {}
+    if env.get("type") not in ENV_TYPES:
+        return None
+    keys = ("maze", "start_cell", "goal_cell") if env["type"] == "maze2d" else ()
+    return env["type"], {k: env[k] for k in keys if env.get(k) is not None}
+
+
+def maze2d_routes(env_cfg: Any) -> Any:
+    """The :class:`~lerobot_cot.envs.maze2d.routes.RouteSet` of a ``maze2d`` env config's start and goal."""
+    from lerobot_cot.envs.maze2d.env import marked_map
+    from lerobot_cot.envs.maze2d.routes import shortest_routes
+
+    return shortest_routes(marked_map(env_cfg.maze, env_cfg.start, env_cfg.goal), env_cfg.start, env_cfg.goal)
+
+
+def route_metrics(routes: Any, paths: list[np.ndarray], first: list[np.ndarray]) -> dict:
+    """Route histogram, routes used and entropy of the rollouts and of their first chunks, wall contacts."""
+    from lerobot_cot.envs.maze2d.routes import route_counts, route_entropy, wall_contacts
+
+    labels = [routes.classify(p) for p in paths]
+    first_labels = [routes.classify(f) for f in first]
+    contacts = np.array([wall_contacts(routes.maze_map, p) for p in paths], dtype=np.float64).reshape(-1, 2)
+    return {
+        "route_labels": labels,
+        "route_counts": route_counts(routes, labels),
+        "routes_used": len({x for x in labels if x >= 0}),
+        "route_entropy_bits": route_entropy(labels, routes.n_routes),
+        "first_chunk_route_labels": first_labels,
+        "first_chunk_route_counts": route_counts(routes, first_labels),
+        "first_chunk_route_entropy_bits": route_entropy(first_labels, routes.n_routes),
+        "wall_contacts": float(contacts[:, 0].mean()),
+        "wall_contacts_sem": sem(contacts[:, 0]),
+        "wall_contact_steps": float(contacts[:, 1].mean()),
+    }
+
+
+def demo_reference(demos: Path, env_cfg: Any) -> dict:
+    """The route split of a maze2d demonstration folder, refused when its maze or cells are not the env's."""
+    from lerobot_cot.envs.maze2d.demos import read_demos
+
+    meta = read_demos(demos)
+    mine = (env_cfg.maze, list(env_cfg.start), list(env_cfg.goal))
+    theirs = (meta["maze"], meta["start_cell"], meta["goal_cell"])
+    if mine != theirs:
+        raise ValueError(f"--demos {demos} are of maze {theirs[0]} {theirs[1]} -> {theirs[2]}, the env is {mine[0]} {mine[1]} -> {mine[2]}")
+    counts = meta["route_counts"]
+    return {
+        "path": portable_path(Path(demos)),
+        "route_counts": counts,
+        "routes_used": sum(1 for k, v in counts.items() if v and k not in ("mixed", "none")),
+        "route_entropy_bits": float("nan") if meta["route_entropy_bits"] is None else meta["route_entropy_bits"],
+        "episodes": len(meta["episodes"]),
     }
 
 
@@ -213,11 +318,73 @@ def write_report(checkpoints: list[dict], out_dir: Path) -> None:
             flags[title] = r["successes"]
             first_title = f"{ck['label']}, {setting_name(r)}: picks a route {r['first_chunk_routed']:.2f}"
             first_panels[first_title] = [np.asarray(p)[: ck["n_action_steps"] + 1] for p in r["paths"]]
-    (out_dir / "maze_eval.md").write_text("\n".join(lines) + "\n")
     ncols = max(len(ck["results"]) for ck in checkpoints)
+    if checkpoints[0].get("env") == "maze2d":
+        lines += ["", *maze2d_table(checkpoints)]
+        (out_dir / "maze_eval.md").write_text("\n".join(lines) + "\n")
+        plot_maze2d(checkpoints, out_dir, ncols)
+        return
+    (out_dir / "maze_eval.md").write_text("\n".join(lines) + "\n")
     layout = checkpoints[0]["layout"]
     plot_paths(panels, out_dir / "maze_eval.png", layout, flags, ncols=ncols)
     plot_paths(first_panels, out_dir / "maze_first_chunk.png", layout, ncols=ncols)
+
+
+def _split(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items() if v or k.startswith("via"))
+
+
+def maze2d_table(checkpoints: list[dict]) -> list[str]:
+    """The route table of a maze2d evaluation: one row per checkpoint and setting."""
+    first = checkpoints[0]
+    lines = [
+        f"Routes, {first['maze']} {tuple(first['start_cell'])} -> {tuple(first['goal_cell'])} "
+        f"({len(first['routes'])} shortest routes; a path's route is the route whose own cells it visits):",
+        "",
+        "| checkpoint | setting | rollouts | route histogram | routes used | entropy (bits) | demonstrations: histogram, "
+        "routes used, entropy | first chunk: histogram | wall contacts / rollout |",
+        "| --- | --- | ---: | --- | ---: | ---: | --- | --- | ---: |",
+    ]
+    for ck in checkpoints:
+        demos = ck.get("demonstrations")
+        ref = (
+            f"{_split(demos['route_counts'])}; {demos['routes_used']}; {demos['route_entropy_bits']:.2f}" if demos else "-"
+        )
+        for r in ck["results"]:
+            lines.append(
+                f"| {ck['label']} | {setting_name(r)} | {r['n_rollouts']} | {_split(r['route_counts'])} | "
+                f"{r['routes_used']} | {r['route_entropy_bits']:.2f} | {ref} | {_split(r['first_chunk_route_counts'])} | "
+                f"{r['wall_contacts']:.1f} ± {r['wall_contacts_sem']:.1f} |"
+            )
+    return lines
+
+
+def plot_maze2d(checkpoints: list[dict], out_dir: Path, ncols: int) -> None:
+    """``maze_eval.png`` and ``maze_first_chunk.png``: one panel per checkpoint and setting, each path
+    coloured by its route (failed rollouts dashed)."""
+    from lerobot_cot.envs.maze2d.env import marked_map
+    from lerobot_cot.envs.maze2d.plots import plot_route_paths
+    from lerobot_cot.envs.maze2d.routes import shortest_routes
+
+    ck0 = checkpoints[0]
+    start, goal = tuple(ck0["start_cell"]), tuple(ck0["goal_cell"])
+    routes = shortest_routes(marked_map(ck0["maze"], start, goal), start, goal)
+    panels, first_panels, flags = {}, {}, {}
+    for ck in checkpoints:
+        for r in ck["results"]:
+            title = (
+                f"{ck['label']}, {setting_name(r)}: success {r['success_rate']:.2f}, TV {r['trajectory_variance']:.2f}, "
+                f"{r['routes_used']} routes"
+            )
+            panels[title] = ([np.asarray(p) for p in r["paths"]], r["route_labels"])
+            flags[title] = r["successes"]
+            first_title = f"{ck['label']}, {setting_name(r)}: first chunk picks a route {r['first_chunk_routed']:.2f}"
+            first_panels[first_title] = (
+                [np.asarray(p)[: ck["n_action_steps"] + 1] for p in r["paths"]],
+                r["first_chunk_route_labels"],
+            )
+    plot_route_paths(panels, out_dir / "maze_eval.png", routes, flags, ncols=ncols)
+    plot_route_paths(first_panels, out_dir / "maze_first_chunk.png", routes, ncols=ncols)
 
 
 DESCRIPTION = "Roll maze checkpoints out N times from one env seed per (solver, NFE); report success rate and Trajectory Variance of the successful rollouts, and plot the paths."
@@ -237,16 +404,36 @@ def run(argv: list[str] | None = None) -> None:
     p.add_argument("--batch-size", type=int, default=50, help="parallel envs")
     p.add_argument("--device", default="cpu")
     p.add_argument("--episode-length", type=int, default=None, help="env steps before a rollout is cut off")
+    p.add_argument(
+        "--env", default=None, choices=ENV_TYPES,
+        help="the env type of the rollouts (default: the checkpoints' train_config.json env, else pointmaze)",
+    )  # fmt: skip
+    p.add_argument("--maze", default=None, help="maze2d: medium or large (default medium)")
+    p.add_argument("--start-cell", type=parse_cell, default=None, help="maze2d: ROW,COL of the start")
+    p.add_argument("--goal-cell", type=parse_cell, default=None, help="maze2d: ROW,COL of the goal")
+    p.add_argument("--demos", type=Path, default=None, help="maze2d: demonstration folder whose route split to compare")
     a = p.parse_args(argv)
+    if a.env is None:
+        trained = [trained_env(ck) for ck in a.checkpoints]
+        if any(t != trained[0] for t in trained):
+            p.error(f"the checkpoints were trained on different envs {trained}; pass --env and its cells")
+        env_type, base = trained[0] or ("pointmaze", {})
+    else:
+        env_type, base = a.env, {}
+    if env_type != "maze2d" and any(v is not None for v in (a.maze, a.start_cell, a.goal_cell, a.demos)):
+        p.error("--maze, --start-cell, --goal-cell and --demos are options of --env maze2d")
     labels = a.labels.split(",") if a.labels else [None] * len(a.checkpoints)
     if len(labels) != len(a.checkpoints):
         p.error(f"--labels has {len(labels)} names for {len(a.checkpoints)} checkpoints")
-    overrides = {} if a.episode_length is None else {"episode_length": a.episode_length}
+    overrides = dict(base) if a.episode_length is None else {**base, "episode_length": a.episode_length}
+    for key, value in (("maze", a.maze), ("start_cell", a.start_cell), ("goal_cell", a.goal_cell)):
+        if value is not None:
+            overrides[key] = value
     labels = [label or default_label(ck) for ck, label in zip(a.checkpoints, labels, strict=True)]
     if len(set(labels)) != len(labels):
         p.error(f"checkpoints need distinct labels, got {labels}; name them with --labels")
     results = [
-        evaluate_checkpoint(ck, a.grid, a.rollouts, a.seed, a.batch_size, a.device, label, overrides)
+        evaluate_checkpoint(ck, a.grid, a.rollouts, a.seed, a.batch_size, a.device, label, overrides, env_type, a.demos)
         for ck, label in zip(a.checkpoints, labels, strict=True)
     ]
     write_report(results, a.out)

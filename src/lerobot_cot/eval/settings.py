@@ -2,10 +2,10 @@
 ``lerobot-eval`` does, counting network evaluations, standard errors, setting names, and result files.
 
 :func:`run_settings` is the one loop over sampler settings (used by ``lerobot-cot-nfe-sweep`` and
-``lerobot-cot-maze-eval``); :func:`read_eval_metrics` is what the model card reads of a run's results.
+``lerobot-cot-maze-eval``); :func:`read_eval_metrics` (in :mod:`lerobot_cot.core.io`, re-exported here)
+is what the model card reads of a run's results.
 """
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -13,6 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+# moved to core.io so that the policy's model card can read results without importing eval; kept here
+# under their old names for the tools and benchmarks that import them from eval.settings
+from lerobot_cot.core.io import json_safe, load_results, read_eval_metrics  # noqa: F401
 
 
 def parse_grid(spec: str, policy_type: str) -> list[tuple[str, int | None]]:
@@ -125,38 +129,6 @@ def portable_path(path: Path) -> str:
         return str(path)
 
 
-def json_safe(obj: Any) -> Any:
-    """``obj`` with every NaN or infinite float replaced by None: result files are strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    return obj
-
-
-# statistics that are undefined for too few samples and are written as null
-_UNDEFINED_AS_NAN = {"trajectory_variance", "first_chunk_tv"}
-
-
-def load_results(path: Path) -> dict:
-    """A results JSON written by :func:`write_report` (or maze-eval), with the statistics that were
-    undefined (standard errors of one episode, TV of fewer than two paths) back as NaN instead of null."""
-
-    def restore(obj: Any) -> Any:
-        if isinstance(obj, dict):
-            return {
-                k: float("nan") if v is None and (k.endswith("_sem") or k in _UNDEFINED_AS_NAN) else restore(v)
-                for k, v in obj.items()
-            }
-        if isinstance(obj, list):
-            return [restore(v) for v in obj]
-        return obj
-
-    return restore(json.loads(Path(path).read_text()))
-
-
 def sem(x: np.ndarray) -> float:
     """Standard error of the mean (NaN for fewer than two values)."""
     return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
@@ -252,26 +224,3 @@ def run_settings(
             from lerobot.envs.utils import close_envs
 
             close_envs(envs)
-
-
-def read_eval_metrics(out_dir: Path) -> dict[str, str] | None:
-    """The metrics a model card shows for a training run's output folder: LeRobot's ``eval_info.json``
-    (``lerobot-eval --output_dir=<that folder>``) or an ``nfe_sweep.json``; None when neither is there or
-    readable (a card must never break a push)."""
-    info_file, sweep_file = Path(out_dir) / "eval_info.json", Path(out_dir) / "nfe_sweep.json"
-    try:
-        if info_file.is_file():
-            overall = json.loads(info_file.read_text()).get("overall", {})
-            keys = ("avg_max_reward", "avg_sum_reward", "pc_success", "n_episodes")
-            return {k: f"{overall[k]:.4g}" for k in keys if isinstance(overall.get(k), int | float)}
-        if sweep_file.is_file():
-            rows = load_results(sweep_file)["checkpoints"][0]["results"]
-            return {
-                f"{r['solver']} NFE {r['nfe_per_chunk']:.1f}: avg max coverage / success": (
-                    f"{r['avg_max_reward']:.3f} / {r['success_rate']:.2f} ({r['n_episodes']} episodes)"
-                )
-                for r in rows
-            }
-    except (OSError, ValueError, KeyError, IndexError, TypeError):
-        return None
-    return None

@@ -35,11 +35,10 @@ from safetensors.torch import load_file, save_file, save_model
 from torch import Tensor, nn
 
 from lerobot_cot.core.coupling import couple
-from lerobot_cot.core.io import atomic_write
+from lerobot_cot.core.io import atomic_write, read_eval_metrics
 from lerobot_cot.core.objectives import objective_loss, sampling_step
 from lerobot_cot.core.pool import CouplingPool
 from lerobot_cot.core.solvers import integrate
-from lerobot_cot.eval.settings import read_eval_metrics
 
 from .adaflow import VarianceHead, adaflow_forward, adaflow_sample, load_missing_head
 from .configuration_cot import CotConfig
@@ -596,6 +595,7 @@ class CotPolicy(PreTrainedPolicy):
         start, most = executed_window(self.config)
         guidance = None
         if self.rtc_enabled and prev_chunk_left_over is not None:
+            check_rtc_config(self.config)  # the solver or NFE may have changed since init_rtc_processor
             prefix = prev_chunk_left_over.to(device=batch[self._obs_keys()[0]].device)
             rtc = self.config.rtc_config
 

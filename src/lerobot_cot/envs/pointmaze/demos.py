@@ -211,7 +211,7 @@ def run(argv: list[str] | None = None) -> None:
         f"routes to {a.out_dir} in {time.perf_counter() - t0:.1f} s"
     )
     if a.plot:
-        from lerobot_cot.eval.plots import episodes_xy, plot_paths
+        from lerobot_cot.envs.pointmaze.plots import episodes_xy, plot_paths
 
         plot_paths({"demonstrations": episodes_xy(a.out_dir)}, a.out_dir / "demos.png", a.layout)
         print(f"wrote {a.out_dir / 'demos.png'}")

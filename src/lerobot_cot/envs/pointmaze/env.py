@@ -14,8 +14,10 @@ reward is 1 and the episode ends on reaching the goal (within 0.45 m, PointMaze'
 ``info["is_success"]`` says so. ``render()`` draws the maze from above with numpy, so videos need no
 OpenGL.
 
-The grid helpers (:func:`free_cells`, :func:`grid_distances`, :func:`noisy_shortest_path`) are pure
-numpy and serve the demonstration generator (:mod:`lerobot_cot.envs.pointmaze.demos`).
+:class:`MarkedMazeEnv` is the same env on any map with one start and one goal cell; ``--env.type=maze2d``
+(:mod:`lerobot_cot.envs.maze2d`) builds on it. The grid helpers (:func:`free_cells`,
+:func:`grid_distances`, :func:`noisy_shortest_path`) are pure numpy and serve the demonstration
+generator (:mod:`lerobot_cot.envs.pointmaze.demos`).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 from lerobot_cot.cli import require
 from lerobot_cot.envs.pointmaze.layouts import FPS, GOAL_RADIUS, LAYOUTS, NAMESPACE, TASK, register_gym_ids
 
-__all__ = ["FPS", "GOAL_RADIUS", "LAYOUTS", "NAMESPACE", "TASK", "PointMazeRoutesEnv"]
+__all__ = ["FPS", "GOAL_RADIUS", "LAYOUTS", "NAMESPACE", "TASK", "MarkedMazeEnv", "PointMazeRoutesEnv"]
 
 
 def find_cell(maze_map: list[list[int | str]], mark: str) -> tuple[int, int]:
@@ -93,14 +95,17 @@ def noisy_shortest_path(
     return path
 
 
-class PointMazeRoutesEnv(gym.Env):
-    """PointMaze with a fixed start and goal, LeRobot-style observations and a numpy top-down render."""
+class MarkedMazeEnv(gym.Env):
+    """PointMaze on a map with one start cell ``"r"`` and one goal cell ``"g"``: LeRobot-style
+    observations, the goal exact, the start at its cell centre plus ``start_noise``, and a numpy
+    top-down render. :class:`PointMazeRoutesEnv` (``--env.type=pointmaze``) and
+    :class:`lerobot_cot.envs.maze2d.env.Maze2dEnv` (``--env.type=maze2d``) are this env on their maps."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(
         self,
-        layout: str = "PointMazeTwoRoutes-v0",
+        maze_map: list[list[int | str]],
         render_mode: str | None = "rgb_array",
         start_noise: float = 0.0,
         cell_pixels: int = 32,
@@ -109,14 +114,11 @@ class PointMazeRoutesEnv(gym.Env):
             "gymnasium_robotics.envs.maze.point_maze", "maze", "the point-mass maze"
         ).PointMazeEnv
 
-        if layout not in LAYOUTS:
-            raise ValueError(f"unknown maze layout {layout!r}; known: {sorted(LAYOUTS)}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         if start_noise < 0:
             raise ValueError(f"start_noise must be >= 0, got {start_noise}")
-        self.layout = layout
-        self.maze_map = LAYOUTS[layout]
+        self.maze_map = maze_map
         self.start_cell = find_cell(self.maze_map, "r")
         self.goal_cell = find_cell(self.maze_map, "g")
         self.render_mode = render_mode
@@ -124,7 +126,7 @@ class PointMazeRoutesEnv(gym.Env):
         # continuing_task=False ends the episode at the goal; reset_target=False keeps the goal put.
         self._maze = PointMazeEnv(maze_map=self.maze_map, continuing_task=False, reset_target=False)
         # PointMaze adds uniform noise of this half-width to both start and goal; the goal stays exact
-        # here and the start gets ``start_noise`` (0: every episode starts at the same point).
+        # here (it is not observed) and the start gets ``start_noise`` (0: the same point every episode).
         self._maze.position_noise_range = 0.0
         self.start_noise = start_noise
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
@@ -155,6 +157,11 @@ class PointMazeRoutesEnv(gym.Env):
     def start_xy(self) -> np.ndarray:
         return self.cell_xy(self.start_cell)
 
+    def cell_of(self, xy: np.ndarray) -> tuple[int, int]:
+        """The (row, col) of the cell holding world point ``xy`` (gymnasium-robotics' own mapping)."""
+        r, c = self._maze.maze.cell_xy_to_rowcol(np.asarray(xy, dtype=np.float64))
+        return int(r), int(c)
+
     # --- gym API ----------------------------------------------------------------------------------
     def _obs(self, point_obs: np.ndarray) -> dict[str, np.ndarray]:
         self._pos = point_obs[:2].copy()
@@ -162,7 +169,8 @@ class PointMazeRoutesEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
-        o, _ = self._maze.reset(seed=seed)
+        cells = {"reset_cell": np.array(self.start_cell), "goal_cell": np.array(self.goal_cell)}
+        o, _ = self._maze.reset(seed=seed, options=cells)
         if self.start_noise > 0:
             # Move the ball before the first step; the maze's own reset put it at the cell centre.
             qpos = self._maze.point_env.data.qpos.copy()
@@ -191,6 +199,22 @@ class PointMazeRoutesEnv(gym.Env):
 
     def close(self) -> None:
         self._maze.close()
+
+
+class PointMazeRoutesEnv(MarkedMazeEnv):
+    """PointMaze on one of :data:`LAYOUTS`, from its fixed start to its fixed goal."""
+
+    def __init__(
+        self,
+        layout: str = "PointMazeTwoRoutes-v0",
+        render_mode: str | None = "rgb_array",
+        start_noise: float = 0.0,
+        cell_pixels: int = 32,
+    ) -> None:
+        if layout not in LAYOUTS:
+            raise ValueError(f"unknown maze layout {layout!r}; known: {sorted(LAYOUTS)}")
+        self.layout = layout
+        super().__init__(LAYOUTS[layout], render_mode, start_noise, cell_pixels)
 
 
 def cell_center_xy(maze_map: list[list[int | str]], cell: tuple[int, int]) -> np.ndarray:
