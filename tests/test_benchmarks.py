@@ -41,6 +41,16 @@ def test_train_overhead_quick():
     assert "cot / independent" in out
 
 
+def test_objective_cost_quick(tmp_path):
+    _, out = run("objective_cost.py", "--quick", "--out", str(tmp_path))
+    *per_objective, flops = json.loads((tmp_path / "objective_cost.json").read_text())
+    assert [r["objective"] for r in per_objective] == ["flow", "shortcut", "meanflow"]
+    assert per_objective[0]["step_ratio"] == 1.0 and all(r["step_s"] > 0 for r in per_objective)
+    assert all(r["saved_mib"] > 0 and r["chunk_latency_nfe1_s"] > 0 for r in per_objective)
+    assert 0 < flops["step_embedding_mflop"] < flops["unet_call_mflop"]
+    assert "step embedding" in out
+
+
 @pytest.mark.skipif(not ZARR.exists(), reason="needs ../shared/data (the Push-T demonstrations)")
 def test_coupler_fit_quick(tmp_path):
     rows, out = run("coupler_fit.py", "--quick", "--out", str(tmp_path))
