@@ -114,16 +114,21 @@ def test_rtc_rollout_runs_the_guided_sampler(checkpoint):
     check_actions_per_tick(actions, summary)
 
 
-def test_rtc_rollout_refuses_dopri5_with_one_line(checkpoint):
-    tmp, env, ckpt = checkpoint
+def refused_rtc_rollout(env, ckpt, solver: str) -> str:
+    """What a lerobot-rollout with RTC printed when it refused to start (it must exit non-zero)."""
     proc = subprocess.run(
         [str(BIN / "lerobot-rollout"), "--strategy.type=base", "--robot.type=cot_sim_pointmaze",
-         f"--policy.path={ckpt}", "--policy.device=cpu", "--policy.solver=dopri5", "--inference.type=rtc",
+         f"--policy.path={ckpt}", "--policy.device=cpu", f"--policy.solver={solver}", "--inference.type=rtc",
          "--duration=1", "--return_to_initial_position=false"],
         env=env, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode != 0
-    assert "solver='dopri5' is refused" in proc.stdout + proc.stderr
+    return proc.stdout + proc.stderr
+
+
+def test_rtc_rollout_refuses_dopri5_with_one_line(checkpoint):
+    _, env, ckpt = checkpoint
+    assert "solver='dopri5' is refused" in refused_rtc_rollout(env, ckpt, "dopri5")
 
 
 @pytest.fixture(scope="module")
@@ -149,14 +154,7 @@ def test_sync_rollout_runs_a_meanflow_checkpoint_at_one_step_and_rtc_refuses_it(
                                     "--policy.solver=euler", "--policy.num_inference_steps=1")  # fmt: skip
     assert "Rollout finished" in out
     check_actions_per_tick(actions, summary)
-    proc = subprocess.run(
-        [str(BIN / "lerobot-rollout"), "--strategy.type=base", "--robot.type=cot_sim_pointmaze",
-         f"--policy.path={ckpt}", "--policy.device=cpu", "--policy.solver=euler", "--inference.type=rtc",
-         "--duration=1", "--return_to_initial_position=false"],
-        env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert proc.returncode != 0
-    assert "Real-Time Chunking supports objective='flow' only" in proc.stdout + proc.stderr
+    assert "Real-Time Chunking supports objective='flow' only" in refused_rtc_rollout(env, ckpt, "euler")
 
 
 def free_port() -> int:

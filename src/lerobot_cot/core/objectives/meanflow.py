@@ -95,8 +95,7 @@ def meanflow_loss(
     ``f`` runs once with gradient on the whole batch for the prediction, and once inside
     ``torch.func.jvp`` without gradient on the rows with ``t > r`` only (for ``t = r`` the correction
     ``(t - r) du/dr`` is zero and the target is ``v``). One JVP with gradient would give both at once but
-    keeps the tangent pass in the autograd graph (about 4x the activation memory of ``flow`` on the Push-T
-    U-Net) and spends it on every row. ``f`` must be a plain function of its inputs and the module's
+    keeps the tangent pass in the autograd graph and spends it on every row. ``f`` must be a plain function of its inputs and the module's
     weights: ``torch.func.jvp`` refuses a DDP wrapper (the policy passes its inner model).
     """
     b = x1.shape[0]

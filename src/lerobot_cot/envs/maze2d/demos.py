@@ -38,8 +38,8 @@ from lerobot_cot.envs.maze2d.routes import (
     shortest_routes,
     wall_contacts,
 )
-from lerobot_cot.envs.pointmaze.demos import maze_features
-from lerobot_cot.envs.pointmaze.env import FPS, TASK
+from lerobot_cot.envs.pointmaze.demos import add_episode, maze_features
+from lerobot_cot.envs.pointmaze.env import FPS
 
 # Measured with --q-noise-sweep, 100 draws per std and start (seed 0): every std from 0.01 to 0.1 made
 # the same route choices (only ties are broken; 51/49, 59/41, 24/36/40), none looped; 0.3 looped 26-39%
@@ -200,19 +200,7 @@ def generate(
                         f"{params.q_noise} does not solve {maze} {list(start)} -> {list(goal)}"
                     )
                 continue
-            n = len(ep["actions"])
-            for t in range(n):
-                ds.add_frame(
-                    {
-                        "observation.state": ep["states"][t],
-                        "action": ep["actions"][t],
-                        "next.reward": ep["rewards"][t : t + 1],
-                        "next.success": ep["successes"][t : t + 1],
-                        "next.done": np.array([t == n - 1]),
-                        "task": TASK,
-                    }
-                )
-            ds.save_episode()
+            n = add_episode(ds, ep)
             paths.append(ep["states"][:, :2])
             episodes.append(
                 {

@@ -43,6 +43,25 @@ class ExpertParams:
             raise ValueError("switch_radius and kp must be > 0 and kd >= 0")
 
 
+def add_episode(ds: Any, ep: dict) -> int:
+    """Write one expert episode's frames (state, action, reward, success, done) to ``ds`` and save it;
+    returns its length. The maze2d demonstrations use it too."""
+    n = len(ep["actions"])
+    for t in range(n):
+        ds.add_frame(
+            {
+                "observation.state": ep["states"][t],
+                "action": ep["actions"][t],
+                "next.reward": ep["rewards"][t : t + 1],
+                "next.success": ep["successes"][t : t + 1],
+                "next.done": np.array([t == n - 1]),
+                "task": TASK,
+            }
+        )
+    ds.save_episode()
+    return n
+
+
 def run_expert_episode(env: Any, rng: np.random.Generator, params: ExpertParams, max_steps: int) -> dict:
     """One episode of the noisy planner; returns states, actions, rewards, the grid path and success."""
     u = env.unwrapped
@@ -147,19 +166,7 @@ def generate(
                         f"{layout} within {max_steps} steps"
                     )
                 continue
-            n = len(ep["actions"])
-            for t in range(n):
-                ds.add_frame(
-                    {
-                        "observation.state": ep["states"][t],
-                        "action": ep["actions"][t],
-                        "next.reward": ep["rewards"][t : t + 1],
-                        "next.success": ep["successes"][t : t + 1],
-                        "next.done": np.array([t == n - 1]),
-                        "task": TASK,
-                    }
-                )
-            ds.save_episode()
+            n = add_episode(ds, ep)
             summaries.append({"length": n, "path": [list(map(int, c)) for c in ep["path"]]})
             bar.update(1)
     ds.finalize()
