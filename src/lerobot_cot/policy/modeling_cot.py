@@ -129,21 +129,30 @@ class CotModel(nn.Module):
         ``s`` (B,): the second time input of ``objective`` shortcut / meanflow (the step length whose
         average velocity is asked for); required by those, refused by ``flow``.
         """
+        return self.unet_call(t, x, self.conditioning(global_cond, s))
+
+    def conditioning(self, global_cond: Tensor, s: Tensor | None) -> Tensor:
+        """The U-Net's FiLM conditioning: the observation's, joined to the embedding of ``s`` when the
+        objective has a second time input. A sampler's ``s`` is fixed per chunk, so it computes this once."""
         if (s is None) != (self.step_encoder is None):
             raise ValueError(
                 f"objective={self.config.objective!r}: the second time input s must be "
                 f"{'given' if s is None else 'None'}."
             )
-        if s is not None:
-            # scaled as t is: the sinusoidal frequencies were made for integer diffusion steps
-            global_cond = torch.cat([global_cond, self.step_encoder(s * self.config.time_scale)], dim=-1)
+        if s is None:
+            return global_cond
+        # scaled as t is: the sinusoidal frequencies were made for integer diffusion steps
+        return torch.cat([global_cond, self.step_encoder(s * self.config.time_scale)], dim=-1)
+
+    def unet_call(self, t: Tensor, x: Tensor, cond: Tensor) -> Tensor:
+        """One network evaluation on a finished conditioning (:meth:`conditioning`)."""
         unet = self.unet
         if self.config.compile_unet and not self.training:
             # kept outside the module tree, so state_dict keys and checkpoints are unchanged
             if self.__dict__.get("_compiled_unet") is None:
                 self.__dict__["_compiled_unet"] = torch.compile(self.unet, dynamic=False)
             unet = self.__dict__["_compiled_unet"]
-        return unet(x, t * self.config.time_scale, global_cond=global_cond)
+        return unet(x, t * self.config.time_scale, global_cond=cond)
 
     def sample(
         self,
@@ -169,7 +178,8 @@ class CotModel(nn.Module):
             return (x.clamp(-1, 1) if cfg.clip_actions else x), per_sample.double().mean().item()
         s_value = sampling_step(cfg.objective, cfg.solver, cfg.num_inference_steps, cfg.shortcut_finest_steps)
         s = None if s_value is None else noise.new_full((noise.shape[0],), s_value)
-        velocity = lambda t, x: self.velocity(t, x, global_cond, s)  # noqa: E731
+        cond = self.conditioning(global_cond, s)  # once per chunk, not once per evaluation
+        velocity = lambda t, x: self.unet_call(t, x, cond)  # noqa: E731
         if guidance is not None:
             velocity = guidance(velocity)
         x, nfe = integrate(
