@@ -9,9 +9,8 @@ first read, and MuJoCo loads only when an env is built.
 
 from dataclasses import dataclass, field
 
-from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.configs.types import PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_cot.envs.maze2d.maps import (
     EPISODE_LENGTH,
@@ -22,6 +21,7 @@ from lerobot_cot.envs.maze2d.maps import (
     check_cells,
     register_gym_id,
 )
+from lerobot_cot.envs.pointmaze.configuration import point_mass_features, point_mass_features_map
 
 
 @EnvConfig.register_subclass("maze2d")
@@ -48,13 +48,8 @@ class Maze2dEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     # Pixels per maze cell in rendered frames (videos of lerobot-eval).
     cell_pixels: int = 32
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(4,)),
-        }
-    )
-    features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
+    features: dict[str, PolicyFeature] = field(default_factory=point_mass_features)
+    features_map: dict[str, str] = field(default_factory=point_mass_features_map)
 
     def __post_init__(self) -> None:
         if self.maze not in MAZES:

@@ -18,6 +18,19 @@ from lerobot_cot.envs.pointmaze.layouts import LAYOUTS, NAMESPACE, register_gym_
 MAZE_LAYOUTS = tuple(LAYOUTS)
 
 
+def point_mass_features() -> dict[str, PolicyFeature]:
+    """The point mass's env features (2-D force; x, y, vx, vy), shared by ``pointmaze`` and ``maze2d``."""
+    return {
+        ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
+        "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(4,)),
+    }
+
+
+def point_mass_features_map() -> dict[str, str]:
+    """How the point mass's env features map to the policy's."""
+    return {ACTION: ACTION, "agent_pos": OBS_STATE}
+
+
 @EnvConfig.register_subclass("pointmaze")
 @dataclass
 class PointMazeEnvConfig(EnvConfig):
@@ -38,13 +51,8 @@ class PointMazeEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     # Pixels per maze cell in rendered frames (videos of lerobot-eval).
     cell_pixels: int = 32
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(4,)),
-        }
-    )
-    features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
+    features: dict[str, PolicyFeature] = field(default_factory=point_mass_features)
+    features_map: dict[str, str] = field(default_factory=point_mass_features_map)
 
     def __post_init__(self) -> None:
         if self.task not in MAZE_LAYOUTS:
