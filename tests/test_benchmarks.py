@@ -141,3 +141,12 @@ def test_rtc_guidance_random_reproduces_the_prefix(tmp_path):
     assert set(rows) == {"euler1", "midpoint2", "euler4"}
     for r in rows.values():
         assert r["max_err_ours"] < 1e-5 < r["max_err_none"]
+
+
+@pytest.mark.skipif(not ZARR.exists(), reason="needs ../shared/data (the Push-T demonstrations)")
+def test_video_reading_quick(tmp_path):
+    run("video_reading.py", "--quick", "--work", str(tmp_path / "work"), "--out", str(tmp_path / "out"))
+    rows = json.loads((tmp_path / "out" / "video_reading.json").read_text())
+    assert [(r["storage"], r["reading"]) for r in rows] == [("frames", "item"), ("video", "item"), ("video", "episode")]
+    assert len({r["frames"] for r in rows}) == 1 and rows[0]["frames"] > 0
+    assert all(r["identical_video_frames"] for r in rows)  # behaviour, not speed

@@ -4,7 +4,8 @@ The result is LeRobot's v3 format written with its own ``LeRobotDataset.create``
 that ``lerobot-eval --env.type=pusht`` (gym-pusht) produces, so a policy trained on it can be evaluated
 in gym-pusht directly:
 
-- ``observation.image``: the recorded 96x96 RGB frame as uint8 (left out with ``--no-images``);
+- ``observation.image``: the recorded 96x96 RGB frame as uint8 (left out with ``--no-images``; stored as
+  video with ``--videos``, LeRobot's encoder, as Hub datasets are);
 - ``observation.state``: agent x, y (``state[:, :2]``);
 - ``observation.environment_state``: gym-pusht's 16 numbers (the 8 corners of the T's two rectangles),
   computed by gym-pusht itself after placing its bodies at the recorded pose;
@@ -66,12 +67,13 @@ def score_state(env: Any, state: np.ndarray) -> tuple[np.ndarray, float, bool]:
     return env_state, reward, bool(coverage > u.success_threshold)
 
 
-def pusht_features(image_hw: tuple[int, int] | None = (96, 96)) -> dict[str, dict]:
-    """The dataset's features; ``image_hw=None`` leaves the camera out (keypoint-only training)."""
+def pusht_features(image_hw: tuple[int, int] | None = (96, 96), videos: bool = False) -> dict[str, dict]:
+    """The dataset's features; ``image_hw=None`` leaves the camera out (keypoint-only training),
+    ``videos=True`` stores the camera as video (LeRobot encodes each episode, as on the Hub)."""
     image = {}
     if image_hw is not None:
         image["observation.image"] = {
-            "dtype": "image",
+            "dtype": "video" if videos else "image",
             "shape": (image_hw[0], image_hw[1], 3),
             "names": ["height", "width", "channels"],
         }
@@ -104,11 +106,13 @@ def convert(
     num_episodes: int | None = None,
     image_writer_threads: int = 4,
     with_images: bool = True,
+    videos: bool = False,
 ) -> Any:
     """Write the first ``num_episodes`` (all if None) episodes to ``out_dir``; return the dataset.
 
     ``with_images=False`` writes no camera: LeRobot's loader then does not decode frames that a keypoint
-    policy never reads (several times faster per batch on a small CPU).
+    policy never reads (several times faster per batch on a small CPU). ``videos=True`` encodes the
+    camera with LeRobot's own video encoder (its defaults: AV1 through PyAV) instead of storing frames.
     """
     import datasets
     from lerobot.datasets import LeRobotDataset
@@ -122,6 +126,8 @@ def convert(
     root = read_zarr(zarr_path)
     ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
     total = len(ends)
+    if videos and not with_images:
+        raise ValueError("--videos encodes the camera: it cannot be combined with --no-images")
     if num_episodes is None:
         num_episodes = total
     if not 1 <= num_episodes <= total:
@@ -137,9 +143,9 @@ def convert(
     ds = LeRobotDataset.create(
         repo_id,
         fps=FPS,
-        features=pusht_features(tuple(images.shape[1:3]) if with_images else None),
+        features=pusht_features(tuple(images.shape[1:3]) if with_images else None, videos=videos),
         root=out_dir,
-        use_videos=False,
+        use_videos=videos,
         image_writer_threads=image_writer_threads,
     )
     for ep in tqdm(range(num_episodes), desc="Converting Push-T episodes", unit="ep"):
@@ -177,10 +183,15 @@ def run(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=None, help="convert the first N episodes (default: all)")
     p.add_argument("--repo-id", default="local/pusht_cchi_v7", help="repo id stored in the dataset's metadata")
     p.add_argument("--no-images", action="store_true", help="leave the camera out (keypoint-only training)")
+    p.add_argument("--videos", action="store_true",
+                   help="store the camera as video (LeRobot's encoder, as Hub datasets are) instead of frames")  # fmt: skip
     p.add_argument("--image-writer-threads", type=int, default=4)
     a = p.parse_args(argv)
+    if a.videos and a.no_images:
+        p.error("--videos encodes the camera: it cannot be combined with --no-images")
     t0 = time.perf_counter()
-    ds = convert(a.zarr, a.out_dir, a.repo_id, a.episodes, a.image_writer_threads, with_images=not a.no_images)
+    ds = convert(a.zarr, a.out_dir, a.repo_id, a.episodes, a.image_writer_threads, with_images=not a.no_images,
+                 videos=a.videos)  # fmt: skip
     print(
         f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.out_dir} "
         f"in {time.perf_counter() - t0:.1f} s"

@@ -157,28 +157,16 @@ class DatasetFrames:
         cls, dataset: Any, config: CotConfig, stats: dict, batch_size: int, progress: bool = True,
         device: str | torch.device = "cpu",
     ) -> DatasetFrames:  # fmt: skip
-        """Read every frame of a LeRobotDataset once (its own decoding, no observation history)."""
+        """Read every frame of a LeRobotDataset once (its own decoding, no observation history).
+
+        A dataset whose cameras are stored as video is read episode by episode (:func:`read_by_episode`):
+        LeRobot's per-item reading seeks in the video for every frame.
+        """
         keys = list(config.image_features) + config.coupler_state_keys
-        n = len(dataset)
-        frames: dict[str, Tensor] = {}
-        episode = torch.empty(n, dtype=torch.long)
-        # Decoding dominates on real datasets; worker processes only pay off beyond a few thousand frames.
-        workers = 0 if n < 4096 else min(4, os.cpu_count() or 1)
-        loader = torch.utils.data.DataLoader(
-            dataset, batch_size=batch_size, shuffle=False, num_workers=workers
-        )
-        off = 0
-        for item in tqdm(loader, desc="coupler: reading dataset frames", disable=not progress, leave=False):
-            b = item["episode_index"].shape[0]
-            for k in keys:
-                v = item[k]
-                if k in config.image_features:  # float [0, 1] -> uint8: Push-T's 25,650 frames in 0.7 GB
-                    v = (v * 255).round().clamp(0, 255).to(torch.uint8)
-                if k not in frames:
-                    frames[k] = torch.empty((n, *v.shape[1:]), dtype=v.dtype)
-                frames[k][off : off + b] = v
-            episode[off : off + b] = item["episode_index"]
-            off += b
+        if any(k in dataset.meta.video_keys for k in config.image_features):
+            frames, episode = read_by_episode(dataset, keys, progress)
+        else:
+            frames, episode = read_by_item(dataset, keys, batch_size, progress)
         return cls(frames, episode, config, stats, batch_size, device)
 
     def __call__(self) -> Iterator[tuple[Tensor | None, list[Tensor]]]:
@@ -194,6 +182,85 @@ class DatasetFrames:
                 scale, offset = self.image_affine[k]
                 batch[k] = self.frames[k][hist].to(self.device).float().mul_(scale).add_(offset)
             yield coupler_blocks(batch, self.config)
+
+
+def read_by_item(
+    dataset: Any, keys: list[str], batch_size: int, progress: bool = True
+) -> tuple[dict[str, Tensor], Tensor]:
+    """Every frame of ``keys`` in dataset order through LeRobot's own item reading (cameras as uint8)."""
+    n = len(dataset)
+    frames: dict[str, Tensor] = {}
+    episode = torch.empty(n, dtype=torch.long)
+    # Decoding dominates on real datasets; worker processes only pay off beyond a few thousand frames.
+    workers = 0 if n < 4096 else min(4, os.cpu_count() or 1)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
+    off = 0
+    for item in tqdm(loader, desc="coupler: reading dataset frames", disable=not progress, leave=False):
+        b = item["episode_index"].shape[0]
+        for k in keys:
+            v = item[k]
+            if k in dataset.meta.camera_keys:  # float [0, 1] -> uint8: Push-T's 25,650 frames in 0.7 GB
+                v = (v * 255).round().clamp(0, 255).to(torch.uint8)
+            if k not in frames:
+                frames[k] = torch.empty((n, *v.shape[1:]), dtype=v.dtype)
+            frames[k][off : off + b] = v
+        episode[off : off + b] = item["episode_index"]
+        off += b
+    return frames, episode
+
+
+# frames decoded per call: one forward pass through the block, memory bounded on big cameras
+VIDEO_BLOCK = 256
+
+
+def read_by_episode(
+    dataset: Any, keys: list[str], progress: bool = True, video_backend: str | None = None
+) -> tuple[dict[str, Tensor], Tensor]:
+    """Every frame of ``keys`` in dataset order, video cameras decoded sequentially per episode.
+
+    Non-video columns come from the parquet rows in one read; each video camera is decoded with LeRobot's
+    ``decode_video_frames`` (its default backend: torchcodec where it loads, else PyAV) in blocks of
+    consecutive timestamps, so the decoder walks forward through each episode once instead of seeking per
+    frame. Cameras come back as uint8 (C, H, W), as ``from_dataset`` keeps them.
+    """
+    from lerobot.datasets.video_utils import decode_video_frames
+    from lerobot.utils.import_utils import get_safe_default_video_backend
+
+    meta = dataset.meta
+    if getattr(dataset, "episodes", None) is not None:
+        raise ValueError("the coupler is fit on the whole dataset (dataset.episodes=None)")
+    video = [k for k in keys if k in meta.video_keys]
+    stored_images = [k for k in keys if k in meta.camera_keys and k not in video]
+    columns = [k for k in keys if k not in meta.camera_keys]
+    hf = dataset.hf_dataset
+    rows = hf.with_format("numpy", columns=[*columns, "episode_index", "timestamp"])[:]
+    episode = torch.from_numpy(np.asarray(rows["episode_index"], dtype=np.int64))
+    frames: dict[str, Tensor] = {k: torch.from_numpy(np.asarray(rows[k])) for k in columns}
+    n = episode.shape[0]
+    for k in stored_images:  # a camera stored as frames beside a video one: LeRobot's own row decoding
+        frames[k] = torch.cat([
+            (torch.stack(hf[lo : lo + VIDEO_BLOCK][k]) * 255).round().clamp(0, 255).to(torch.uint8)
+            for lo in range(0, n, VIDEO_BLOCK)
+        ])  # fmt: skip
+    backend = video_backend or get_safe_default_video_backend()
+    logging.info("COT: reading %s from video episode by episode (backend %s)", video, backend)
+    timestamps = np.asarray(rows["timestamp"], dtype=np.float64)
+    bounds = torch.nonzero(torch.diff(episode, prepend=episode[:1] - 1)).flatten().tolist() + [n]
+    bar = tqdm(total=n * len(video), desc=f"coupler: decoding video episodes ({backend})", disable=not progress,
+               leave=False)  # fmt: skip
+    for k in video:
+        blocks = []
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            ep = int(episode[lo])
+            offset = float(meta.episodes[ep][f"videos/{k}/from_timestamp"])
+            path = Path(dataset.root) / meta.get_video_file_path(ep, k)
+            for b in range(lo, hi, VIDEO_BLOCK):
+                ts = (timestamps[b : min(b + VIDEO_BLOCK, hi)] + offset).tolist()
+                blocks.append(decode_video_frames(path, ts, dataset.tolerance_s, backend, return_uint8=True))
+                bar.update(len(ts))
+        frames[k] = torch.cat(blocks)
+    bar.close()
+    return frames, episode
 
 
 def fit_coupler_on_dataset(
