@@ -150,3 +150,21 @@ def test_video_reading_quick(tmp_path):
     assert [(r["storage"], r["reading"]) for r in rows] == [("frames", "item"), ("video", "item"), ("video", "episode")]
     assert len({r["frames"] for r in rows}) == 1 and rows[0]["frames"] > 0
     assert all(r["identical_video_frames"] for r in rows)  # behaviour, not speed
+
+
+def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
+    args = ["maze2d.py", "--quick", "--methods", "independent", "--seeds", "1,2", "--grid", "euler:1,euler:2",
+            "--work", str(tmp_path / "w"), "--out", str(tmp_path / "out")]  # fmt: skip
+    run(*args, timeout=900)
+    report = json.loads((tmp_path / "out" / "maze2d.json").read_text())
+    assert [(r["method"], r["setting"], r["seeds"]) for r in report["rows"]] == [
+        ("independent", "euler 1", 2), ("independent", "euler 2", 2)
+    ]
+    assert sorted(report["runs"]) == ["independent_s1", "independent_s2"]
+    first = report["rows"][0]
+    per_seed = [report["runs"][f"independent_s{s}"]["results"][0]["stalled_steps"] for s in (1, 2)]
+    assert math.isclose(first["stalled_steps"], sum(per_seed) / 2)  # the mean over the training seeds
+    assert sum(first["route_histogram"].values()) == 2 * 2  # two rollouts per seed, each classified
+    stamp = {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
+    run(*args, timeout=900)  # everything is reused
+    assert stamp and stamp == {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}

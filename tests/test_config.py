@@ -105,3 +105,7 @@ def test_configs_folder_parses_with_lerobots_train_parser():
             k: v for k, v in raw["cot"].items() if k not in ("policy", "job_name")
         }
     assert [raw[m]["policy"].get("coupling") for m in ("cot", "independent", "ot")] == ["cot", "independent", "ot"]
+    m = cfgs["maze2d_cot"]  # the paper's maze settings on a CPU-sized U-Net
+    assert (m.env.type, m.env.maze, m.batch_size, m.policy.coupling, m.policy.num_clusters) == ("maze2d", "medium", 64, "cot", 16)
+    assert (m.policy.n_obs_steps, m.policy.horizon, m.policy.n_action_steps) == (2, 60, 50)
+    assert (m.policy.optimizer_lr, m.policy.scheduler_warmup_steps) == (1e-4, 1500)

@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -164,10 +165,18 @@ def free_port() -> int:
 
 
 def test_async_policy_server_serves_the_robot_client(checkpoint):
+    serve_robot_client(*checkpoint, "async.jsonl")
+
+
+def test_async_policy_server_serves_a_meanflow_checkpoint(meanflow_checkpoint):
+    serve_robot_client(*meanflow_checkpoint, "async_meanflow.jsonl")
+
+
+def serve_robot_client(tmp: Path, env: dict, ckpt: Path, log_name: str) -> None:
+    """lerobot-cot-policy-server + LeRobot's robot client on the simulated robot: 50 actions, clean stops."""
     pytest.importorskip("grpc")
-    tmp, env, ckpt = checkpoint
     port = free_port()
-    log = tmp / "async.jsonl"
+    log = tmp / log_name
     server = subprocess.Popen(
         [str(BIN / "lerobot-cot-policy-server"), "--host=127.0.0.1", f"--port={port}", "--fps=50"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp,

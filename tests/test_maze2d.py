@@ -480,8 +480,7 @@ def trained(demos):
     run(
         [
             str(BIN / "lerobot-train"),
-            f"--config_path={ROOT / 'configs' / 'pointmaze_cot.json'}",
-            "--env.type=maze2d",
+            f"--config_path={ROOT / 'configs' / 'maze2d_cot.json'}",
             "--dataset.repo_id=local/maze2d_medium",
             f"--dataset.root={tmp / 'demos'}",
             f"--output_dir={tmp / 'train'}",

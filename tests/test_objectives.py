@@ -222,6 +222,19 @@ def test_refusals_are_one_line(overrides, pattern):
     assert "\n" not in str(e.value)
 
 
+def test_an_evaluation_grid_refuses_a_shortcut_step_count_before_any_rollout():
+    from lerobot_cot.eval.settings import run_settings
+
+    policy = CotPolicy(tiny_config(image_hw=None, coupling="independent", objective="shortcut", solver="euler",
+                                   num_inference_steps=2))  # fmt: skip
+    evaluated = []
+    with pytest.raises(ValueError, match="power of two") as e:
+        run_settings(policy, [("euler", 1), ("euler", 5)], lambda s, n: evaluated.append((s, n)) or {}, "sc", str)
+    assert evaluated == [] and "\n" not in str(e.value)
+    rows = run_settings(policy, [("euler", 4), ("midpoint", 3)], lambda s, n: {}, "sc", str)  # midpoint: any N
+    assert [(r["solver"], r["nfe_setting"]) for r in rows] == [("euler", 4), ("midpoint", 3)]
+
+
 def test_rtc_refuses_the_new_objectives_in_one_line():
     from lerobot_cot.policy.rtc import CotRTCConfig
 

@@ -200,6 +200,13 @@ def run_settings(
                 f"{label}: grid setting 'adaflow' needs a checkpoint trained with adaflow=true (a variance "
                 "head); this one has none. See docs/guide.md, AdaFlow baseline."
             )
+        if policy.config.type == "cot":  # a grid setting the objective cannot sample fails before any rollout
+            from lerobot_cot.core.objectives import check_objective_sampling
+
+            cfg = policy.config
+            for solver, nfe in settings:
+                steps = cfg.num_inference_steps if nfe is None else nfe
+                check_objective_sampling(cfg.objective, solver, steps, cfg.shortcut_finest_steps)
         counter = NfeCounter(policy)
         rows = []
         for solver, nfe in settings:

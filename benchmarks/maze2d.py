@@ -1,0 +1,172 @@
+"""D4RL maze2d (medium / large on Gymnasium-Robotics' PointMaze): CFM, COT and OT-CFM over training seeds.
+
+Writes 100 D4RL-expert demonstrations of one (maze, start) with ``lerobot-cot-maze2d-demos`` (each with its
+route), trains every (method, seed) from ``configs/maze2d_cot.json`` (the paper's maze settings: horizon 60
+with 50 executed, 2 observations, K = 16, batch 64, AdamW 1e-4, cosine with 1,500 warm-up steps; a
+CPU-sized U-Net) through :mod:`lerobot_cot.data.fast_data`, rolls each checkpoint out 100 times with
+``lerobot-cot-maze-eval --env maze2d`` at euler 1 / 2 / 5, and writes per method and setting the mean ± s.e.
+over training seeds of success, steps to goal, stalled steps, wall contacts, routes used, route entropy,
+TV and the first chunk's route pick, beside the route histogram summed over seeds and the demonstrations'
+split. Finished demonstrations, trainings and evaluations in ``--work`` are reused, so the script can be
+rerun until the table is complete.
+
+    python benchmarks/maze2d.py --work <work>/maze2d --maze medium --out benchmarks/results/maze2d/medium
+    python benchmarks/maze2d.py --work <work>/maze2d --maze large --start-cell 1,8 --seeds 1000 --out ...
+    python benchmarks/maze2d.py --objective shortcut --methods independent,cot --seeds 1000,2000 --out ...
+    python benchmarks/maze2d.py --quick --work /tmp/m2 --out /tmp/m2/out       # a test runs this
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from common import ROOT, TINY_NET, as_cli_args, write_json
+from pusht_cpu import _run
+
+# method -> lerobot-train arguments; OT-CFM is COT's K = 1 limit, run as minibatch OT
+METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.coupling=cot"],
+           "ot": ["--policy.coupling=ot"]}  # fmt: skip
+METRICS = [  # (column, maze_eval result key, format)
+    ("success", "success_rate", "{:.2f}"),
+    ("steps to goal", "steps_to_goal", "{:.0f}"),
+    ("stalled", "stalled_steps", "{:.0f}"),
+    ("wall contacts", "wall_contacts", "{:.1f}"),
+    ("routes used", "routes_used", "{:.1f}"),
+    ("entropy (bits)", "route_entropy_bits", "{:.2f}"),
+    ("TV", "trajectory_variance", "{:.0f}"),
+    ("first chunk picks a route", "first_chunk_routed", "{:.2f}"),
+]
+
+
+def mean_sem(values: list[float]) -> tuple[float, float]:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else float("nan")
+
+
+def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict], str]:
+    """Rows (method, setting) with mean ± s.e. over seeds, and the markdown table."""
+    rows = []
+    methods = sorted({m for m, _ in evals}, key=list(METHODS).index)
+    for method in methods:
+        runs = [evals[k] for k in sorted(evals) if k[0] == method]
+        for i, first in enumerate(runs[0]["results"]):
+            per_seed = [r["results"][i] for r in runs]
+            hist: dict[str, int] = {}
+            for r in per_seed:
+                for route, n in r["route_counts"].items():
+                    hist[route] = hist.get(route, 0) + n
+            row = {"method": method, "setting": f"{first['solver']} {first['nfe_setting']}", "seeds": len(runs),
+                   "route_histogram": hist}  # fmt: skip
+            for _, key, _ in METRICS:
+                row[key], row[f"{key}_sem_over_seeds"] = mean_sem([r.get(key) for r in per_seed])
+            rows.append(row)
+    head = "| method | setting | seeds | " + " | ".join(c for c, _, _ in METRICS) + " | routes (all seeds) |"
+    used = sum(1 for k, v in demos["route_counts"].items() if v and k not in ("mixed", "none"))
+    lines = [f"demonstrations: {_hist(demos['route_counts'])} ({used} routes, "
+             f"{demos['route_entropy_bits']:.2f} bits)", "", head, "|" + " --- |" * (len(METRICS) + 4)]  # fmt: skip
+    for r in rows:
+        cells = []
+        for _, key, fmt in METRICS:
+            m, s = r[key], r[f"{key}_sem_over_seeds"]
+            cells.append("–" if not math.isfinite(m) else fmt.format(m) + ("" if not math.isfinite(s) else " ± " + fmt.format(s)))
+        lines.append(f"| {r['method']} | {r['setting']} | {r['seeds']} | " + " | ".join(cells) + f" | {_hist(r['route_histogram'])} |")
+    return rows, "\n".join(lines) + "\n"
+
+
+def _hist(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items() if v)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--maze", default="medium", choices=("medium", "large"))
+    p.add_argument("--start-cell", default=None, help="ROW,COL (default: the maze's multimodal start)")
+    p.add_argument("--methods", default="independent,cot,ot")
+    p.add_argument("--seeds", default="1000,2000,3000", help="training seeds")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: the config's)")
+    p.add_argument("--episodes", type=int, default=100, help="demonstrations")
+    p.add_argument("--rollouts", type=int, default=100, help="rollouts per (checkpoint, setting)")
+    p.add_argument("--grid", default="euler:1,euler:2,euler:5")
+    p.add_argument("--eval-seed", type=int, default=0)
+    p.add_argument("--objective", default="flow", choices=("flow", "shortcut", "meanflow"))
+    p.add_argument("--parallel", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="4 demonstrations, 3 steps, 2 short rollouts, tiny network")
+    p.add_argument("--work", type=Path, required=True, help="demonstrations, runs and logs (outside the repository)")
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args()
+    methods = [m for m in a.methods.split(",") if m]
+    if unknown := [m for m in methods if m not in METHODS]:
+        p.error(f"--methods: unknown {unknown}; choose from {list(METHODS)}")
+    seeds = [int(s) for s in a.seeds.split(",") if s]
+    extra, eval_extra = [], []
+    if a.quick:
+        a.episodes, a.rollouts, a.steps = 4, 2, 3
+        extra = [*as_cli_args(TINY_NET), "--batch_size=8", "--policy.num_clusters=2", "--policy.scheduler_warmup_steps=0"]
+        eval_extra = ["--episode-length=40"]
+    if a.objective != "flow":
+        extra.append(f"--policy.objective={a.objective}")
+        if a.objective == "shortcut" and a.grid == p.get_default("grid"):
+            a.grid = "euler:1,euler:2,euler:4"  # a shortcut model's euler N needs N a power of two
+    start = a.start_cell or "default"
+    place = f"{a.maze}_{start.replace(',', '_')}"
+    demos = a.work / f"demos_{place}_{a.episodes}"
+    if not (demos / "meta" / "info.json").is_file():
+        cmd = [sys.executable, "-m", "lerobot_cot.envs.maze2d.demos", str(demos), f"--maze={a.maze}",
+               f"--episodes={a.episodes}", "--seed=0", "--plot", *([f"--start-cell={a.start_cell}"] if a.start_cell else [])]  # fmt: skip
+        _run(cmd, a.work / "logs" / f"demos_{place}.log", 2)
+    env_args = [f"--env.maze={a.maze}", *([f"--env.start_cell=[{a.start_cell}]"] if a.start_cell else [])]
+    suffix = "" if a.objective == "flow" else f"_{a.objective}"
+    steps = a.steps or json.loads((ROOT / "configs" / "maze2d_cot.json").read_text())["steps"]
+
+    def train(job: tuple[str, int]) -> Path:
+        method, seed = job
+        out = a.work / "train" / f"{place}_{method}{suffix}_s{seed}_{steps}"
+        ckpt = out / "checkpoints" / "last" / "pretrained_model"
+        if not ckpt.is_dir():
+            if out.exists():
+                raise FileExistsError(f"{out} exists without a finished checkpoint; remove it to retrain")
+            _run([sys.executable, "-m", "lerobot_cot.data.fast_data", f"--config_path={ROOT / 'configs' / 'maze2d_cot.json'}",
+                  f"--dataset.repo_id=local/maze2d_{place}", f"--dataset.root={demos}", f"--output_dir={out}",
+                  f"--steps={steps}", f"--save_freq={steps}", f"--seed={seed}", f"--job_name=maze2d_{method}",
+                  *env_args, *METHODS[method], *extra], a.work / "logs" / f"train_{out.name}.log", a.threads)  # fmt: skip
+        return ckpt
+
+    def evaluate(job: tuple[str, int], ckpt: Path) -> dict:
+        out = a.work / "eval" / f"{ckpt.parents[2].name}_e{a.eval_seed}_{a.rollouts}"
+        if not (out / "maze_eval.json").is_file():
+            _run([sys.executable, "-m", "lerobot_cot.eval.maze_eval", str(ckpt), f"--out={out}", f"--labels={job[0]}_s{job[1]}",
+                  f"--grid={a.grid}", f"--rollouts={a.rollouts}", f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}",
+                  "--env=maze2d", f"--maze={a.maze}", *([f"--start-cell={a.start_cell}"] if a.start_cell else []),
+                  f"--demos={demos}", *eval_extra], a.work / "logs" / f"eval_{out.name}.log", a.threads)  # fmt: skip
+        return json.loads((out / "maze_eval.json").read_text())["checkpoints"][0]
+
+    jobs = [(m, s) for m in methods for s in seeds]
+    with ThreadPoolExecutor(a.parallel) as pool:
+        ckpts = list(pool.map(train, jobs))
+        evals = dict(zip(jobs, pool.map(evaluate, jobs, ckpts), strict=True))
+    demo_meta = json.loads((demos / "maze_demos.json").read_text())
+    rows, table = summarise(evals, demo_meta)
+    a.out.mkdir(parents=True, exist_ok=True)
+    header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}, objective {a.objective}, {steps} steps, "
+              f"{a.rollouts} rollouts per setting from env seed {a.eval_seed}; mean ± s.e. over training seeds\n\n")  # fmt: skip
+    (a.out / "maze2d.md").write_text(header + table)
+    command = "python benchmarks/maze2d.py " + " ".join("<work>" if x == str(a.work) else x for x in sys.argv[1:])
+    write_json(a.out / "maze2d.json", {"command": command, "maze": a.maze, "start_cell": a.start_cell, "steps": steps,
+                                       "objective": a.objective, "demonstrations": {k: demo_meta[k] for k in ("route_counts", "route_entropy_bits")},
+                                       "rows": rows, "runs": {f"{m}_s{s}": e for (m, s), e in evals.items()}})  # fmt: skip
+    if (demos / "demos.png").is_file():
+        (a.out / "demos.png").write_bytes((demos / "demos.png").read_bytes())
+    print(header + table)
+
+
+if __name__ == "__main__":
+    main()
