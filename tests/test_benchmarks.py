@@ -168,3 +168,27 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     stamp = {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
     run(*args, timeout=900)  # everything is reused
     assert stamp and stamp == {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
+
+
+def test_maze_seeds_means_over_training_seeds_and_pairs_cot_with_cfm(tmp_path):
+    def result(steps, success):
+        return {"solver": "euler", "nfe_setting": 1, "success_rate": success, "steps_to_goal": steps,
+                "stalled_steps": steps / 10, "first_chunk_routed": 0.5}  # fmt: skip
+
+    folders = []
+    for seed, (cot, cfm) in {1000: (200.0, 240.0), 2000: (180.0, 190.0), 3000: (190.0, 230.0)}.items():
+        f = tmp_path / f"s{seed}"
+        f.mkdir()
+        (f / "run.json").write_text(json.dumps({"command": f"benchmarks/maze.py --steps 2000 --seed {seed} --out x"}))
+        ck = [{"label": "cot", "seed": 0, "results": [result(cot, 1.0)]},
+              {"label": "independent", "seed": 0, "results": [result(cfm, 0.9)]}]  # fmt: skip
+        (f / "maze_eval.json").write_text(json.dumps({"checkpoints": ck}))
+        folders.append(str(f))
+    run("maze_seeds.py", *folders, "--out", str(tmp_path / "out"))
+    report = json.loads((tmp_path / "out" / "maze_seeds.json").read_text())
+    cot = next(r for r in report["rows"] if r["method"] == "cot")
+    assert cot["training_seeds"] == [1000, 2000, 3000] and math.isclose(cot["steps_to_goal"], 190.0)
+    assert math.isclose(cot["steps_to_goal_sem"], 10.0 / math.sqrt(3))  # sd 10 over 3 seeds
+    (paired,) = report["cot_minus_cfm"]
+    assert math.isclose(paired["steps_to_goal"], -30.0)  # (-40, -10, -40) / 3
+    assert math.isclose(paired["success_rate"], 0.1)
