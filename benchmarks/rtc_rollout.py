@@ -91,6 +91,7 @@ def listen_and_roll_out(args: argparse.Namespace) -> None:
         f"--policy.num_inference_steps={nfe}", f"--inference.type={inference}",
         f"--duration={args.ticks / args.fps}", "--return_to_initial_position=false",
         *([f"--inference.rtc.execution_horizon={args.execution_horizon}"] if inference == "rtc" else []),
+        *([f"--inference.{x}" for x in args.inference_arg] if inference == "rtc" else []),
     ]  # fmt: skip
     try:
         lerobot_rollout.main()
@@ -269,6 +270,9 @@ def main() -> None:
     p.add_argument("--fps", default="30,100")
     p.add_argument("--ticks", type=int, default=2000, help="control ticks per run")
     p.add_argument("--execution-horizon", type=int, default=10, help="RTC's execution_horizon")
+    p.add_argument("--inference-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="an RTC engine option, passed as --inference.KEY=VALUE (e.g. queue_threshold=50, "
+                   "rtc.max_guidance_weight=1e-6); repeatable, RTC settings only")  # fmt: skip
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--reuse", action="store_true", help="summarise settings whose logs are already in --work")
     p.add_argument("--async-seconds", type=float, default=0, help="also measure the async server this long")
@@ -301,7 +305,7 @@ def main() -> None:
             log.unlink(missing_ok=True)
             cmd = [sys.executable, __file__, str(a.checkpoint), f"--setting={setting}", f"--fps={fps}",
                    f"--ticks={a.ticks}", f"--execution-horizon={a.execution_horizon}", f"--robot-log={log}",
-                   f"--listen-out={heard}"]  # fmt: skip
+                   f"--listen-out={heard}", *[f"--inference-arg={x}" for x in a.inference_arg]]  # fmt: skip
             with open(stem.with_suffix(".log"), "w") as f:
                 rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
             if rc != 0:
@@ -329,7 +333,7 @@ def main() -> None:
         write_json(a.out / "rtc_rollout.json", {
             "command": "python benchmarks/rtc_rollout.py <checkpoint> " + " ".join(sys.argv[2:]),
             "checkpoint": repo_path(a.checkpoint), "ticks": a.ticks, "execution_horizon": a.execution_horizon,
-            "rows": rows, "async": measured_async})  # fmt: skip
+            "inference_args": a.inference_arg, "repeat_frame": os.environ.get("COT_BENCH_REPEAT_FRAME") == "1", "rows": rows, "async": measured_async})  # fmt: skip
         (a.out / "rtc_rollout.md").write_text(text)
 
 
