@@ -7,12 +7,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from synthetic import make_tiny_dataset  # noqa: F401  (re-exported for the tests)
 
 from lerobot_cot.policy.configuration_cot import CotConfig
 from lerobot_cot.policy.presets import TINY_NET, as_cli_args
+
+# the shared Push-T human demonstrations, next to the repository (see ../shared/data/README.md)
+PUSHT_ZARR = Path(__file__).resolve().parents[2] / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+needs_pusht_demos = pytest.mark.skipif(not PUSHT_ZARR.exists(), reason="needs ../shared/data (the Push-T demonstrations)")
 
 SMALL_NET = dict(TINY_NET)  # the package's tiny preset, shared with the benchmarks' --quick modes
 SMALL_ARGS = as_cli_args(TINY_NET)

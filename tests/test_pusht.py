@@ -11,14 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import BIN, SMALL_ARGS, offline_env, run
+from helpers import BIN, PUSHT_ZARR, SMALL_ARGS, needs_pusht_demos, offline_env, run
 
 ROOT = Path(__file__).resolve().parents[1]
-ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
-pytestmark = [
-    pytest.mark.skipif(not ZARR.exists(), reason="needs ../shared/data (the Push-T demonstrations)"),
-    pytest.mark.slow,  # converts demonstrations, trains, runs LeRobot's tools
-]
+ZARR = PUSHT_ZARR
+pytestmark = [needs_pusht_demos, pytest.mark.slow]  # converts demonstrations, trains, runs LeRobot's tools
 N_EPISODES = 3
 
 
