@@ -112,3 +112,20 @@ def test_converter_refuses_videos_without_images(tmp_path):
                            "--videos", "--no-images"], env=offline_env(tmp_path), capture_output=True, text=True)  # fmt: skip
     assert proc.returncode != 0 and "cannot be combined with --no-images" in proc.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_episode_reading_of_a_camera_stored_as_frames_equals_item_reading(tmp_path):
+    """read_by_episode's path for a camera stored as frames (beside a video one in a mixed dataset)."""
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_cot.data.pusht_convert import convert
+    from lerobot_cot.policy.coupler_data import read_by_episode, read_by_item
+
+    convert(ZARR, tmp_path / "frames", repo_id="local/pusht1f", num_episodes=1, image_writer_threads=1)
+    ds = LeRobotDataset("local/pusht1f", root=tmp_path / "frames")
+    keys = ["observation.image", "observation.state"]
+    by_episode, ep1 = read_by_episode(ds, keys, False)
+    by_item, ep2 = read_by_item(ds, keys, 64, False)
+    assert torch.equal(ep1, ep2)
+    for k in keys:
+        assert by_episode[k].dtype == by_item[k].dtype and torch.equal(by_episode[k], by_item[k]), k
