@@ -35,7 +35,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from common import repo_path, write_json
+from common import hide_work, repo_path, write_json
 from pusht_cpu import _run, logged_bar
 from resumable_train import last_step
 
@@ -199,7 +199,7 @@ def run_one(task: str, run: str, work: Path, epochs: int, eval_epochs: list[int]
             "flow": flow,
         }  # fmt: skip
         for k in ("head_checkpoint", "flow_checkpoint"):  # the work folder is not the repository's: name it
-            result[k] = result[k].replace(str(work.resolve()), "<work>")
+            result[k] = hide_work(result[k], work)
         write_json(work / "adaflow" / f"{task}_{run}_e{e}.json", result, indent=1)
         results.append(result)
     return results

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # the shared Push-T human demonstrations, next to the repository (see ../shared/data/README.md)
 ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 
-__all__ = ["ROOT", "TINY_NET", "ZARR", "add_zarr_argument", "as_cli_args", "repo_path", "save_report", "write_json"]
+__all__ = ["ROOT", "TINY_NET", "ZARR", "add_zarr_argument", "as_cli_args", "hide_work", "repo_path", "save_report", "write_json"]
 
 
 def add_zarr_argument(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +32,14 @@ def repo_path(path: Path) -> str:
         return str(Path(path).resolve().relative_to(ROOT))
     except ValueError:
         return str(path)
+
+
+def hide_work(text: str, work: Path) -> str:
+    """``text`` with the work folder (outside the repository) named ``<work>``, not by the machine's path."""
+    for form in {str(Path(work).resolve()), str(work)}:
+        if Path(form).is_absolute():
+            text = text.replace(form, "<work>")
+    return text
 
 
 def write_json(path: Path, obj: Any, indent: int = 1) -> None:

@@ -26,7 +26,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from common import ROOT, TINY_NET, as_cli_args, repo_path, write_json
+from common import ROOT, TINY_NET, as_cli_args, hide_work, repo_path, write_json
 from pusht_cpu import _logged_train_seconds, _run
 
 SMALL = [*as_cli_args(TINY_NET), "--batch_size=8"]
@@ -114,10 +114,14 @@ def main() -> None:
     eval_s = _run(cmd, a.work / "logs" / f"maze_eval_{tag}.log", 2)
     a.out.mkdir(parents=True, exist_ok=True)
     shutil.copy(demos / "demos.png", a.out / "demos.png")
-    for f in ("maze_eval.json", "maze_eval.md", "maze_eval.png", "maze_first_chunk.png"):  # the npz stays in --work
+    for f in ("maze_eval.png", "maze_first_chunk.png"):  # the npz stays in --work
         shutil.copy(a.work / f"eval_{tag}" / f, a.out / f)
+    for f in ("maze_eval.json", "maze_eval.md"):  # checkpoints in --work, named <work>
+        (a.out / f).write_text(hide_work((a.work / f"eval_{tag}" / f).read_text(), a.work))
+    for j in jobs:
+        j["checkpoint"] = hide_work(j["checkpoint"], a.work)
     run = {
-        "command": " ".join(sys.argv),
+        "command": hide_work(" ".join(sys.argv), a.work),
         "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
         "steps": a.steps,
         "demonstrations": a.episodes,

@@ -26,7 +26,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from common import ROOT, TINY_NET, as_cli_args, write_json
+from common import ROOT, TINY_NET, as_cli_args, hide_work, write_json
 from pusht_cpu import _run
 
 # method -> lerobot-train arguments; OT-CFM is COT's K = 1 limit, run as minibatch OT
@@ -159,10 +159,11 @@ def main() -> None:
     header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}, objective {a.objective}, {steps} steps, "
               f"{a.rollouts} rollouts per setting from env seed {a.eval_seed}; mean ± s.e. over training seeds\n\n")  # fmt: skip
     (a.out / "maze2d.md").write_text(header + table)
-    command = "python benchmarks/maze2d.py " + " ".join("<work>" if x == str(a.work) else x for x in sys.argv[1:])
+    command = hide_work("python benchmarks/maze2d.py " + " ".join(sys.argv[1:]), a.work)
     write_json(a.out / "maze2d.json", {"command": command, "maze": a.maze, "start_cell": a.start_cell, "steps": steps,
                                        "objective": a.objective, "demonstrations": {k: demo_meta[k] for k in ("route_counts", "route_entropy_bits")},
                                        "rows": rows, "runs": {f"{m}_s{s}": e for (m, s), e in evals.items()}})  # fmt: skip
+    (a.out / "maze2d.json").write_text(hide_work((a.out / "maze2d.json").read_text(), a.work))  # checkpoint paths
     if (demos / "demos.png").is_file():
         (a.out / "demos.png").write_bytes((demos / "demos.png").read_bytes())
     print(header + table)

@@ -25,7 +25,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from common import ROOT, TINY_NET, add_zarr_argument, as_cli_args, repo_path, write_json
+from common import ROOT, TINY_NET, add_zarr_argument, as_cli_args, hide_work, repo_path, write_json
 from resumable_train import last_step, train
 
 from lerobot_cot.eval.settings import load_results
@@ -368,8 +368,8 @@ def main() -> None:
             if r["method"] != "diffusion":
                 r.setdefault("objective", "flow")
         for r in runs:  # the work folder lies outside the repository: name it, not the machine's path
-            r["checkpoint"] = r["checkpoint"].replace(str(a.work.resolve()), "<work>")
-            r["sweep"]["path"] = str(r["sweep"]["path"]).replace(str(a.work.resolve()), "<work>")
+            r["checkpoint"] = hide_work(r["checkpoint"], a.work)
+            r["sweep"]["path"] = hide_work(str(r["sweep"]["path"]), a.work)
         everything = kept + runs
         write_json(old, {"command": "python benchmarks/pusht_evidence.py --work <work> --steps <steps> "
                          "(each run's own in its 'command')", "runs": everything}, indent=1)  # fmt: skip

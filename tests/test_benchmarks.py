@@ -100,6 +100,8 @@ def test_maze_quick(tmp_path):
     for f in ("maze_eval.png", "demos.png", "run.json"):
         assert (out / f).stat().st_size > 0
     assert not (out / "maze_paths.npz").exists()  # the paths stay in --work
+    for f in ("maze_eval.json", "run.json"):  # the work folder is named, not its path
+        assert str(tmp_path / "work") not in (out / f).read_text() and "<work>" in (out / f).read_text(), f
 
 
 def test_import_time_quick(tmp_path):
@@ -165,6 +167,7 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     per_seed = [report["runs"][f"independent_s{s}"]["results"][0]["stalled_steps"] for s in (1, 2)]
     assert math.isclose(first["stalled_steps"], sum(per_seed) / 2)  # the mean over the training seeds
     assert sum(first["route_histogram"].values()) == 2 * 2  # two rollouts per seed, each classified
+    assert str(tmp_path / "w") not in (tmp_path / "out" / "maze2d.json").read_text()  # <work>, not the path
     stamp = {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
     run(*args, timeout=900)  # everything is reused
     assert stamp and stamp == {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
