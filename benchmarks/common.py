@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from lerobot_cot.eval.settings import json_safe
@@ -18,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # the shared Push-T human demonstrations, next to the repository (see ../shared/data/README.md)
 ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 
-__all__ = ["ROOT", "TINY_NET", "ZARR", "add_zarr_argument", "as_cli_args", "hide_work", "repo_path", "save_report", "write_json"]
+__all__ = ["ROOT", "TINY_NET", "ZARR", "add_zarr_argument", "as_cli_args", "hide_work", "mean_sem", "mean_sem_cell", "repo_path", "save_report", "write_json"]
 
 
 def add_zarr_argument(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +42,22 @@ def hide_work(text: str, work: Path) -> str:
         if Path(form).is_absolute():
             text = text.replace(form, "<work>")
     return text
+
+
+def mean_sem(values: list[float | None]) -> tuple[float, float]:
+    """Mean and standard error of the finite values (NaN when none; the s.e. NaN for fewer than two)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else float("nan")
+
+
+def mean_sem_cell(m: float, s: float, fmt: str, signed: bool = False) -> str:
+    """A table cell ``m ± s`` in ``fmt`` (``–`` for NaN; no ``±`` part when the s.e. is NaN)."""
+    if not math.isfinite(m):
+        return "–"
+    head = fmt.replace("{:", "{:+") if signed else fmt
+    return head.format(m) + ("" if not math.isfinite(s) else " ± " + fmt.format(s))
 
 
 def write_json(path: Path, obj: Any, indent: int = 1) -> None:

@@ -20,13 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
-from common import ROOT, TINY_NET, as_cli_args, hide_work, write_json
+from common import ROOT, TINY_NET, as_cli_args, hide_work, mean_sem, mean_sem_cell, write_json
 from pusht_cpu import _run
 
 # method -> lerobot-train arguments; OT-CFM is COT's K = 1 limit, run as minibatch OT
@@ -42,13 +40,6 @@ METRICS = [  # (column, maze_eval result key, format)
     ("TV", "trajectory_variance", "{:.0f}"),
     ("first chunk picks a route", "first_chunk_routed", "{:.2f}"),
 ]
-
-
-def mean_sem(values: list[float]) -> tuple[float, float]:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else float("nan")
 
 
 def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict], str]:
@@ -73,10 +64,7 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
     lines = [f"demonstrations: {_hist(demos['route_counts'])} ({used} routes, "
              f"{demos['route_entropy_bits']:.2f} bits)", "", head, "|" + " --- |" * (len(METRICS) + 4)]  # fmt: skip
     for r in rows:
-        cells = []
-        for _, key, fmt in METRICS:
-            m, s = r[key], r[f"{key}_sem_over_seeds"]
-            cells.append("–" if not math.isfinite(m) else fmt.format(m) + ("" if not math.isfinite(s) else " ± " + fmt.format(s)))
+        cells = [mean_sem_cell(r[key], r[f"{key}_sem_over_seeds"], fmt) for _, key, fmt in METRICS]
         lines.append(f"| {r['method']} | {r['setting']} | {r['seeds']} | " + " | ".join(cells) + f" | {_hist(r['route_histogram'])} |")
     return rows, "\n".join(lines) + "\n"
 

@@ -13,29 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from common import repo_path, write_json
+from common import mean_sem, mean_sem_cell, repo_path, write_json
 
 METRICS = [("success", "success_rate", "{:.2f}"), ("steps to goal", "steps_to_goal", "{:.1f}"),
            ("stalled steps", "stalled_steps", "{:.1f}"), ("first chunk picks a route", "first_chunk_routed", "{:.2f}")]  # fmt: skip
-
-
-def _stat(values: list[float]) -> tuple[float, float, int]:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return float("nan"), float("nan"), 0
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else float("nan"), int(v.size)
-
-
-def _cell(m: float, s: float, fmt: str, signed: bool = False) -> str:
-    if not math.isfinite(m):
-        return "–"
-    head = fmt.replace("{:", "{:+") if signed else fmt
-    return head.format(m) + ("" if not math.isfinite(s) else " ± " + fmt.format(s))
 
 
 def collect(folders: list[Path]) -> dict:
@@ -69,12 +54,12 @@ def main() -> None:
                     per_seed[seed].append(r)
             row = {"method": label, "setting": setting, "env_seeds": list(scope), "training_seeds": sorted(per_seed)}
             for _, key, _ in METRICS:  # a training seed's value: its mean over the env seeds in scope
-                row[key], row[f"{key}_sem"], _ = _stat([float(np.mean([r[key] for r in rs])) for rs in per_seed.values()])
+                row[key], row[f"{key}_sem"] = mean_sem([float(np.mean([r[key] for r in rs])) for rs in per_seed.values()])
             rows.append(row)
     lines = ["| env seeds | method | setting | training seeds | " + " | ".join(c for c, _, _ in METRICS) + " |",
              "| --- | --- | --- | ---: |" + " --- |" * len(METRICS)]  # fmt: skip
     for r in rows:
-        cells = [_cell(r[k], r[f"{k}_sem"], f) for _, k, f in METRICS]
+        cells = [mean_sem_cell(r[k], r[f"{k}_sem"], f) for _, k, f in METRICS]
         seeds = ", ".join(map(str, r["env_seeds"]))
         lines.append(f"| {seeds} | {r['method']} | {r['setting']} | {len(r['training_seeds'])} | " + " | ".join(cells) + " |")
     # COT - CFM per training seed (paired), pooled over env seeds
@@ -93,13 +78,13 @@ def main() -> None:
                 by_seed[seed].append(d)
         row = {"setting": setting, "training_seeds": sorted(by_seed)}
         for _, k, _ in METRICS:
-            row[k], row[f"{k}_sem"], _ = _stat([float(np.mean([d[k] for d in ds])) for ds in by_seed.values()])
+            row[k], row[f"{k}_sem"] = mean_sem([float(np.mean([d[k] for d in ds])) for ds in by_seed.values()])
         paired.append(row)
     lines += ["", "COT − CFM, paired by training seed (pooled over the env seeds):", "",
               "| setting | training seeds | " + " | ".join(c for c, _, _ in METRICS) + " |",
               "| --- | ---: |" + " --- |" * len(METRICS)]  # fmt: skip
     for r in paired:
-        cells = [_cell(r[k], r[f"{k}_sem"], f, signed=True) for _, k, f in METRICS]
+        cells = [mean_sem_cell(r[k], r[f"{k}_sem"], f, signed=True) for _, k, f in METRICS]
         lines.append(f"| {r['setting']} | {len(r['training_seeds'])} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
     print(text)

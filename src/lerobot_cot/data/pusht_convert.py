@@ -187,8 +187,6 @@ def run(argv: list[str] | None = None) -> None:
                    help="store the camera as video (LeRobot's encoder, as Hub datasets are) instead of frames")  # fmt: skip
     p.add_argument("--image-writer-threads", type=int, default=4)
     a = p.parse_args(argv)
-    if a.videos and a.no_images:
-        p.error("--videos encodes the camera: it cannot be combined with --no-images")
     t0 = time.perf_counter()
     ds = convert(a.zarr, a.out_dir, a.repo_id, a.episodes, a.image_writer_threads, with_images=not a.no_images,
                  videos=a.videos)  # fmt: skip

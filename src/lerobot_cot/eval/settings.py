@@ -17,6 +17,7 @@ import numpy as np
 # moved to core.io so that the policy's model card can read results without importing eval; kept here
 # under their old names for the tools and benchmarks that import them from eval.settings
 from lerobot_cot.core.io import json_safe, load_results, read_eval_metrics  # noqa: F401
+from lerobot_cot.core.objectives import check_objective_sampling
 
 
 def parse_grid(spec: str, policy_type: str) -> list[tuple[str, int | None]]:
@@ -201,8 +202,6 @@ def run_settings(
                 "head); this one has none. See docs/guide.md, AdaFlow baseline."
             )
         if policy.config.type == "cot":  # a grid setting the objective cannot sample fails before any rollout
-            from lerobot_cot.core.objectives import check_objective_sampling
-
             cfg = policy.config
             for solver, nfe in settings:
                 steps = cfg.num_inference_steps if nfe is None else nfe

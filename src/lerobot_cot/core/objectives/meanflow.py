@@ -95,8 +95,8 @@ def meanflow_loss(
     ``f`` runs once with gradient on the whole batch for the prediction, and once inside
     ``torch.func.jvp`` without gradient on the rows with ``t > r`` only (for ``t = r`` the correction
     ``(t - r) du/dr`` is zero and the target is ``v``). One JVP with gradient would give both at once but
-    keeps the tangent pass in the autograd graph and spends it on every row. ``f`` must be a plain function of its inputs and the module's
-    weights: ``torch.func.jvp`` refuses a DDP wrapper (the policy passes its inner model).
+    keeps the tangent pass in the autograd graph and spends it on every row. ``f`` must be a plain function
+    of its inputs and the module's weights: ``torch.func.jvp`` refuses a DDP wrapper (the policy passes its inner model).
     """
     b = x1.shape[0]
     r, t = sample_interval(b, x1.device, equal_fraction=equal_fraction, mean=time_mean, std=time_std,
