@@ -7,8 +7,9 @@ CPU-sized U-Net) through :mod:`lerobot_cot.data.fast_data`, rolls each checkpoin
 ``lerobot-cot-maze-eval --env maze2d`` at euler 1 / 2 / 5, and writes per method and setting the mean ± s.e.
 over training seeds of success, steps to goal, stalled steps, wall contacts, routes used, route entropy,
 TV and the first chunk's route pick, beside the route histogram summed over seeds and the demonstrations'
-split. Finished demonstrations, trainings and evaluations in ``--work`` are reused, so the script can be
-rerun until the table is complete.
+split. Finished demonstrations, trainings and evaluations in ``--work`` are reused, and so are the runs already
+recorded in ``--out``'s ``maze2d.json`` with the same settings (a new machine, whose work folder is empty,
+trains only what the committed table lacks), so the script can be rerun until the table is complete.
 
     python benchmarks/maze2d.py --work <work>/maze2d --maze medium --out benchmarks/results/maze2d/medium
     python benchmarks/maze2d.py --work <work>/maze2d --maze large --start-cell 1,8 --seeds 1000 --out ...
@@ -54,19 +55,35 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
             for r in per_seed:
                 for route, n in r["route_counts"].items():
                     hist[route] = hist.get(route, 0) + n
+            # each seed's share of rollouts per route, so the split gets an s.e. over training seeds too
+            shares = {route: mean_sem([r["route_counts"].get(route, 0) / max(sum(r["route_counts"].values()), 1)
+                                       for r in per_seed]) for route in hist}  # fmt: skip
             row = {"method": method, "setting": f"{first['solver']} {first['nfe_setting']}", "seeds": len(runs),
-                   "route_histogram": hist}  # fmt: skip
+                   "route_histogram": hist, "route_shares": shares}  # fmt: skip
             for _, key, _ in METRICS:
                 row[key], row[f"{key}_sem_over_seeds"] = mean_sem([r.get(key) for r in per_seed])
             rows.append(row)
-    head = "| method | setting | seeds | " + " | ".join(c for c, _, _ in METRICS) + " | routes (all seeds) |"
+    head = "| method | setting | seeds | " + " | ".join(c for c, _, _ in METRICS) + " | route shares (± s.e. over seeds) | routes (all seeds) |"
     used = sum(1 for k, v in demos["route_counts"].items() if v and k not in ("mixed", "none"))
     lines = [f"demonstrations: {_hist(demos['route_counts'])} ({used} routes, "
-             f"{demos['route_entropy_bits']:.2f} bits)", "", head, "|" + " --- |" * (len(METRICS) + 4)]  # fmt: skip
+             f"{demos['route_entropy_bits']:.2f} bits)", "", head, "|" + " --- |" * (len(METRICS) + 5)]  # fmt: skip
     for r in rows:
         cells = [mean_sem_cell(r[key], r[f"{key}_sem_over_seeds"], fmt) for _, key, fmt in METRICS]
-        lines.append(f"| {r['method']} | {r['setting']} | {r['seeds']} | " + " | ".join(cells) + f" | {_hist(r['route_histogram'])} |")
+        split = ", ".join(f"{k} {mean_sem_cell(m, e, '{:.2f}')}" for k, (m, e) in r["route_shares"].items()
+                          if r["route_histogram"][k])  # fmt: skip
+        lines.append(f"| {r['method']} | {r['setting']} | {r['seeds']} | " + " | ".join(cells)
+                     + f" | {split} | {_hist(r['route_histogram'])} |")  # fmt: skip
     return rows, "\n".join(lines) + "\n"
+
+
+def recorded_runs(path: Path, settings: dict) -> dict[str, dict]:
+    """The per-(method, seed) evaluations of an earlier report at ``path`` made with the same ``settings``."""
+    if not path.is_file():
+        return {}
+    report = json.loads(path.read_text())
+    if any(report.get(k) != v for k, v in settings.items()):
+        return {}  # another maze, budget or evaluation: nothing in it is this table's
+    return report["runs"]
 
 
 def _hist(counts: dict[str, int]) -> str:
@@ -137,10 +154,16 @@ def main() -> None:
                   f"--demos={demos}", *eval_extra], a.work / "logs" / f"eval_{out.name}.log", a.threads)  # fmt: skip
         return json.loads((out / "maze_eval.json").read_text())["checkpoints"][0]
 
+    settings = {"maze": a.maze, "start_cell": a.start_cell, "steps": steps, "objective": a.objective,
+                "episodes": a.episodes, "rollouts": a.rollouts, "grid": a.grid, "eval_seed": a.eval_seed}  # fmt: skip
+    recorded = recorded_runs(a.out / "maze2d.json", settings)
     jobs = [(m, s) for m in methods for s in seeds]
+    todo = [j for j in jobs if f"{j[0]}_s{j[1]}" not in recorded]
     with ThreadPoolExecutor(a.parallel) as pool:
-        ckpts = list(pool.map(train, jobs))
-        evals = dict(zip(jobs, pool.map(evaluate, jobs, ckpts), strict=True))
+        ckpts = list(pool.map(train, todo))
+        evals = dict(zip(todo, pool.map(evaluate, todo, ckpts), strict=True))
+    evals |= {j: recorded[f"{j[0]}_s{j[1]}"] for j in jobs if j not in evals}
+    evals = {j: evals[j] for j in jobs}  # method-major, seeds in order, whichever ran now
     demo_meta = json.loads((demos / "maze_demos.json").read_text())
     rows, table = summarise(evals, demo_meta)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -148,8 +171,7 @@ def main() -> None:
               f"{a.rollouts} rollouts per setting from env seed {a.eval_seed}; mean ± s.e. over training seeds\n\n")  # fmt: skip
     (a.out / "maze2d.md").write_text(header + table)
     command = hide_work("python benchmarks/maze2d.py " + " ".join(sys.argv[1:]), a.work)
-    write_json(a.out / "maze2d.json", {"command": command, "maze": a.maze, "start_cell": a.start_cell, "steps": steps,
-                                       "objective": a.objective, "demonstrations": {k: demo_meta[k] for k in ("route_counts", "route_entropy_bits")},
+    write_json(a.out / "maze2d.json", {"command": command, **settings, "demonstrations": {k: demo_meta[k] for k in ("route_counts", "route_entropy_bits")},
                                        "rows": rows, "runs": {f"{m}_s{s}": e for (m, s), e in evals.items()}})  # fmt: skip
     (a.out / "maze2d.json").write_text(hide_work((a.out / "maze2d.json").read_text(), a.work))  # checkpoint paths
     if (demos / "demos.png").is_file():

@@ -167,10 +167,15 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     per_seed = [report["runs"][f"independent_s{s}"]["results"][0]["stalled_steps"] for s in (1, 2)]
     assert math.isclose(first["stalled_steps"], sum(per_seed) / 2)  # the mean over the training seeds
     assert sum(first["route_histogram"].values()) == 2 * 2  # two rollouts per seed, each classified
+    assert math.isclose(sum(m for m, _ in first["route_shares"].values()), 1.0)  # each seed's shares sum to 1
     assert str(tmp_path / "w") not in (tmp_path / "out" / "maze2d.json").read_text()  # <work>, not the path
     stamp = {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
     run(*args, timeout=900)  # everything is reused
     assert stamp and stamp == {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
+    # a new machine: empty work folder, the committed report in --out; its recorded runs are not retrained
+    run(*args[:-4], "--work", str(tmp_path / "w2"), "--out", str(tmp_path / "out"), timeout=900)
+    assert not (tmp_path / "w2" / "train").exists()
+    assert json.loads((tmp_path / "out" / "maze2d.json").read_text())["rows"] == report["rows"]
 
 
 def test_maze_seeds_means_over_training_seeds_and_pairs_cot_with_cfm(tmp_path):
