@@ -9,7 +9,8 @@ over training seeds of success, steps to goal, stalled steps, wall contacts, rou
 TV and the first chunk's route pick, beside the route histogram summed over seeds and the demonstrations'
 split. Finished demonstrations, trainings and evaluations in ``--work`` are reused, and so are the runs already
 recorded in ``--out``'s ``maze2d.json`` with the same settings (a new machine, whose work folder is empty,
-trains only what the committed table lacks), so the script can be rerun until the table is complete.
+trains only what the committed table lacks); the table keeps those recorded runs beside this call's
+``--methods`` × ``--seeds``, so jobs run one (method, seed) at a time add up to one table.
 
     python benchmarks/maze2d.py --work <work>/maze2d --maze medium --out benchmarks/results/maze2d/medium
     python benchmarks/maze2d.py --work <work>/maze2d --maze large --start-cell 1,8 --seeds 1000 --out ...
@@ -162,8 +163,12 @@ def main() -> None:
     with ThreadPoolExecutor(a.parallel) as pool:
         ckpts = list(pool.map(train, todo))
         evals = dict(zip(todo, pool.map(evaluate, todo, ckpts), strict=True))
-    evals |= {j: recorded[f"{j[0]}_s{j[1]}"] for j in jobs if j not in evals}
-    evals = {j: evals[j] for j in jobs}  # method-major, seeds in order, whichever ran now
+    # the table holds every recorded run with these settings plus this call's: jobs run one at a time add up
+    # (read again now, so a job that finished beside this one while it trained is kept too)
+    for key, e in recorded_runs(a.out / "maze2d.json", settings).items():
+        method, seed = key.rsplit("_s", 1)
+        evals.setdefault((method, int(seed)), e)
+    evals = {j: evals[j] for j in sorted(evals, key=lambda j: (list(METHODS).index(j[0]), j[1]))}
     demo_meta = json.loads((demos / "maze_demos.json").read_text())
     rows, table = summarise(evals, demo_meta)
     a.out.mkdir(parents=True, exist_ok=True)

@@ -172,10 +172,12 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     stamp = {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
     run(*args, timeout=900)  # everything is reused
     assert stamp and stamp == {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
-    # a new machine: empty work folder, the committed report in --out; its recorded runs are not retrained
-    run(*args[:-4], "--work", str(tmp_path / "w2"), "--out", str(tmp_path / "out"), timeout=900)
+    # a new machine: empty work folder, the committed report in --out; its recorded runs are not retrained,
+    # and a call naming one seed keeps the other's recorded run in the table
+    run(*args[:5], "2", *args[6:-4], "--work", str(tmp_path / "w2"), "--out", str(tmp_path / "out"), timeout=900)
     assert not (tmp_path / "w2" / "train").exists()
-    assert json.loads((tmp_path / "out" / "maze2d.json").read_text())["rows"] == report["rows"]
+    again = json.loads((tmp_path / "out" / "maze2d.json").read_text())
+    assert again["rows"] == report["rows"] and again["runs"] == report["runs"]
 
 
 def test_maze_seeds_means_over_training_seeds_and_pairs_cot_with_cfm(tmp_path):
