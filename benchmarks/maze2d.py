@@ -77,14 +77,14 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
     return rows, "\n".join(lines) + "\n"
 
 
-def recorded_runs(path: Path, settings: dict) -> dict[str, dict]:
-    """The per-(method, seed) evaluations of an earlier report at ``path`` made with the same ``settings``."""
+def recorded_runs(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
+    """The evaluations of an earlier report at ``path`` made with the same ``settings``, by (method, seed)."""
     if not path.is_file():
         return {}
     report = json.loads(path.read_text())
     if any(report.get(k) != v for k, v in settings.items()):
         return {}  # another maze, budget or evaluation: nothing in it is this table's
-    return report["runs"]
+    return {(key.rsplit("_s", 1)[0], int(key.rsplit("_s", 1)[1])): e for key, e in report["runs"].items()}
 
 
 def _hist(counts: dict[str, int]) -> str:
@@ -158,16 +158,13 @@ def main() -> None:
     settings = {"maze": a.maze, "start_cell": a.start_cell, "steps": steps, "objective": a.objective,
                 "episodes": a.episodes, "rollouts": a.rollouts, "grid": a.grid, "eval_seed": a.eval_seed}  # fmt: skip
     recorded = recorded_runs(a.out / "maze2d.json", settings)
-    jobs = [(m, s) for m in methods for s in seeds]
-    todo = [j for j in jobs if f"{j[0]}_s{j[1]}" not in recorded]
+    todo = [(m, s) for m in methods for s in seeds if (m, s) not in recorded]
     with ThreadPoolExecutor(a.parallel) as pool:
         ckpts = list(pool.map(train, todo))
         evals = dict(zip(todo, pool.map(evaluate, todo, ckpts), strict=True))
     # the table holds every recorded run with these settings plus this call's: jobs run one at a time add up
     # (read again now, so a job that finished beside this one while it trained is kept too)
-    for key, e in recorded_runs(a.out / "maze2d.json", settings).items():
-        method, seed = key.rsplit("_s", 1)
-        evals.setdefault((method, int(seed)), e)
+    evals = recorded_runs(a.out / "maze2d.json", settings) | evals
     evals = {j: evals[j] for j in sorted(evals, key=lambda j: (list(METHODS).index(j[0]), j[1]))}
     demo_meta = json.loads((demos / "maze_demos.json").read_text())
     rows, table = summarise(evals, demo_meta)

@@ -155,9 +155,11 @@ def test_video_reading_quick(tmp_path):
 
 
 def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
-    args = ["maze2d.py", "--quick", "--methods", "independent", "--seeds", "1,2", "--grid", "euler:1,euler:2",
-            "--work", str(tmp_path / "w"), "--out", str(tmp_path / "out")]  # fmt: skip
-    run(*args, timeout=900)
+    def args(seeds: str = "1,2", work: str = "w") -> list[str]:
+        return ["maze2d.py", "--quick", "--methods", "independent", "--seeds", seeds, "--grid", "euler:1,euler:2",
+                "--work", str(tmp_path / work), "--out", str(tmp_path / "out")]  # fmt: skip
+
+    run(*args(), timeout=900)
     report = json.loads((tmp_path / "out" / "maze2d.json").read_text())
     assert [(r["method"], r["setting"], r["seeds"]) for r in report["rows"]] == [
         ("independent", "euler 1", 2), ("independent", "euler 2", 2)
@@ -170,11 +172,11 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     assert math.isclose(sum(m for m, _ in first["route_shares"].values()), 1.0)  # each seed's shares sum to 1
     assert str(tmp_path / "w") not in (tmp_path / "out" / "maze2d.json").read_text()  # <work>, not the path
     stamp = {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
-    run(*args, timeout=900)  # everything is reused
+    run(*args(), timeout=900)  # everything is reused
     assert stamp and stamp == {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
     # a new machine: empty work folder, the committed report in --out; its recorded runs are not retrained,
     # and a call naming one seed keeps the other's recorded run in the table
-    run(*args[:5], "2", *args[6:-4], "--work", str(tmp_path / "w2"), "--out", str(tmp_path / "out"), timeout=900)
+    run(*args(seeds="2", work="w2"), timeout=900)
     assert not (tmp_path / "w2" / "train").exists()
     again = json.loads((tmp_path / "out" / "maze2d.json").read_text())
     assert again["rows"] == report["rows"] and again["runs"] == report["runs"]
