@@ -7,10 +7,12 @@ CPU-sized U-Net) through :mod:`lerobot_cot.data.fast_data`, rolls each checkpoin
 ``lerobot-cot-maze-eval --env maze2d`` at euler 1 / 2 / 5, and writes per method and setting the mean ± s.e.
 over training seeds of success, steps to goal, stalled steps, wall contacts, routes used, route entropy,
 TV and the first chunk's route pick, beside the route histogram summed over seeds and the demonstrations'
-split. Finished demonstrations, trainings and evaluations in ``--work`` are reused, and so are the runs already
-recorded in ``--out``'s ``maze2d.json`` with the same settings (a new machine, whose work folder is empty,
-trains only what the committed table lacks); the table keeps those recorded runs beside this call's
-``--methods`` × ``--seeds``, so jobs run one (method, seed) at a time add up to one table.
+split; then COT and OT-CFM minus CFM paired by training seed (the same metrics and each demonstrated route's
+share), the figures a comparison of couplings is read from. Finished demonstrations, trainings and
+evaluations in ``--work`` are reused, and so are the runs already recorded in ``--out``'s ``maze2d.json``
+with the same settings (a new machine, whose work folder is empty, trains only what the committed table
+lacks); the table keeps those recorded runs beside this call's ``--methods`` × ``--seeds``, so jobs run one
+(method, seed) at a time add up to one table.
 
     python benchmarks/maze2d.py --work <work>/maze2d --maze medium --out benchmarks/results/maze2d/medium
     python benchmarks/maze2d.py --work <work>/maze2d --maze large --start-cell 1,8 --seeds 1000 --out ...
@@ -57,8 +59,7 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
                 for route, n in r["route_counts"].items():
                     hist[route] = hist.get(route, 0) + n
             # each seed's share of rollouts per route, so the split gets an s.e. over training seeds too
-            shares = {route: mean_sem([r["route_counts"].get(route, 0) / max(sum(r["route_counts"].values()), 1)
-                                       for r in per_seed]) for route in hist}  # fmt: skip
+            shares = {route: mean_sem([_share(r, route) for r in per_seed]) for route in hist}
             row = {"method": method, "setting": f"{first['solver']} {first['nfe_setting']}", "seeds": len(runs),
                    "route_histogram": hist, "route_shares": shares}  # fmt: skip
             for _, key, _ in METRICS:
@@ -75,6 +76,43 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
         lines.append(f"| {r['method']} | {r['setting']} | {r['seeds']} | " + " | ".join(cells)
                      + f" | {split} | {_hist(r['route_histogram'])} |")  # fmt: skip
     return rows, "\n".join(lines) + "\n"
+
+
+def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict], str]:
+    """Each method minus CFM (``independent``) on the same training seed, mean ± s.e. of the differences.
+
+    Pairing by seed takes out what a seed does to both methods alike (the seeds' spread is most of the s.e.
+    of the main table), so this is where a difference between couplings is read. Route shares are per
+    demonstrated route, a fixed route rather than each run's rarer one, so a seed that swaps routes shows.
+    """
+    routes = [k for k, v in demos["route_counts"].items() if v and k not in ("mixed", "none")]
+    base = {s: e for (m, s), e in evals.items() if m == "independent"}
+    rows = []
+    for method in sorted({m for m, _ in evals} - {"independent"}, key=list(METHODS).index):
+        seeds = sorted(s for m, s in evals if m == method and s in base)
+        for i, first in enumerate(base[seeds[0]]["results"] if seeds else []):
+            pairs = [(evals[(method, s)]["results"][i], base[s]["results"][i]) for s in seeds]
+            row = {"method": method, "baseline": "independent", "setting": f"{first['solver']} {first['nfe_setting']}",
+                   "seeds": seeds}  # fmt: skip
+            for _, key, _ in METRICS:
+                row[key], row[f"{key}_sem_over_seeds"] = mean_sem(
+                    [a[key] - b[key] if a.get(key) is not None and b.get(key) is not None else None for a, b in pairs])
+            row["route_shares"] = {r: mean_sem([_share(a, r) - _share(b, r) for a, b in pairs]) for r in routes}
+            rows.append(row)
+    if not rows:
+        return rows, ""
+    lines = ["Paired by training seed: method − CFM (independent), mean ± s.e. of the per-seed differences", "",
+             "| method − CFM | setting | seeds | " + " | ".join(c for c, _, _ in METRICS) + " | " +
+             " | ".join(f"share {r}" for r in routes) + " |", "|" + " --- |" * (len(METRICS) + len(routes) + 3)]  # fmt: skip
+    for r in rows:
+        cells = [mean_sem_cell(r[key], r[f"{key}_sem_over_seeds"], fmt, signed=True) for _, key, fmt in METRICS]
+        cells += [mean_sem_cell(*r["route_shares"][k], "{:.2f}", signed=True) for k in routes]
+        lines.append(f"| {r['method']} | {r['setting']} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
+    return rows, "\n".join(lines) + "\n"
+
+
+def _share(result: dict, route: str) -> float:
+    return result["route_counts"].get(route, 0) / max(sum(result["route_counts"].values()), 1)
 
 
 def recorded_runs(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
@@ -168,13 +206,15 @@ def main() -> None:
     evals = {j: evals[j] for j in sorted(evals, key=lambda j: (list(METHODS).index(j[0]), j[1]))}
     demo_meta = json.loads((demos / "maze_demos.json").read_text())
     rows, table = summarise(evals, demo_meta)
+    differences, paired_table = paired(evals, demo_meta)
+    table += "\n" + paired_table if paired_table else ""
     a.out.mkdir(parents=True, exist_ok=True)
     header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}, objective {a.objective}, {steps} steps, "
               f"{a.rollouts} rollouts per setting from env seed {a.eval_seed}; mean ± s.e. over training seeds\n\n")  # fmt: skip
     (a.out / "maze2d.md").write_text(header + table)
     command = hide_work("python benchmarks/maze2d.py " + " ".join(sys.argv[1:]), a.work)
     write_json(a.out / "maze2d.json", {"command": command, **settings, "demonstrations": {k: demo_meta[k] for k in ("route_counts", "route_entropy_bits")},
-                                       "rows": rows, "runs": {f"{m}_s{s}": e for (m, s), e in evals.items()}})  # fmt: skip
+                                       "rows": rows, "minus_independent": differences, "runs": {f"{m}_s{s}": e for (m, s), e in evals.items()}})  # fmt: skip
     (a.out / "maze2d.json").write_text(hide_work((a.out / "maze2d.json").read_text(), a.work))  # checkpoint paths
     if (demos / "demos.png").is_file():
         (a.out / "demos.png").write_bytes((demos / "demos.png").read_bytes())

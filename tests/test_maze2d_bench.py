@@ -1,0 +1,42 @@
+"""benchmarks/maze2d.py's tables from recorded runs: means over seeds and differences paired by seed."""
+
+import math
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import maze2d  # noqa: E402
+
+DEMOS = {"route_counts": {"via A": 60, "via B": 40, "mixed": 0}, "route_entropy_bits": 0.97}
+
+
+def _run(success: float, steps: float, a: int, b: int) -> dict:
+    result = {"solver": "euler", "nfe_setting": 1, "success_rate": success, "steps_to_goal": steps,
+              "route_counts": {"via A": a, "via B": b, "mixed": 10 - a - b}}  # fmt: skip
+    for _, key, _ in maze2d.METRICS:
+        result.setdefault(key, 0.0)
+    return {"results": [result]}
+
+
+def test_paired_differences_are_taken_seed_by_seed_on_each_demonstrated_route():
+    # seed 2 is better for both methods; pairing removes it, so COT's +0.1 success shows with s.e. 0
+    evals = {("independent", 1): _run(0.5, 400, 10, 0), ("independent", 2): _run(0.9, 300, 8, 2),
+             ("cot", 1): _run(0.6, 410, 7, 3), ("cot", 2): _run(1.0, 290, 4, 5),
+             ("ot", 1): _run(0.2, 500, 5, 5), ("ot", 3): _run(0.0, 0, 0, 0)}  # fmt: skip
+    rows, table = maze2d.paired(evals, DEMOS)
+    cot, ot = rows
+    assert (cot["method"], cot["seeds"], ot["method"], ot["seeds"]) == ("cot", [1, 2], "ot", [1])  # seed 3 unpaired
+    assert math.isclose(cot["success_rate"], 0.1) and math.isclose(cot["success_rate_sem_over_seeds"], 0.0, abs_tol=1e-12)
+    assert math.isclose(cot["steps_to_goal"], 0.0)  # +10 and -10
+    # route B: +0.3 on seed 1 and +0.3 on seed 2 (a fixed route, not each run's rarer one)
+    assert all(math.isclose(x, y, abs_tol=1e-12) for x, y in zip(cot["route_shares"]["via B"], (0.3, 0.0), strict=True))
+    assert math.isclose(cot["route_shares"]["via A"][0], -0.35)  # -0.3 and -0.4, the mixed 0.1 in seed 2
+    assert list(cot["route_shares"]) == ["via A", "via B"]  # demonstrated routes only
+    assert math.isclose(ot["route_shares"]["via B"][0], 0.5) and math.isnan(ot["route_shares"]["via B"][1])
+    assert "| cot | euler 1 | 2 | +0.10 ± 0.00 |" in table
+
+
+def test_no_paired_block_without_cfm_runs():
+    assert maze2d.paired({("cot", 1): _run(1.0, 300, 5, 5)}, DEMOS) == ([], "")
