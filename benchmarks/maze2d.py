@@ -66,7 +66,7 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
                 row[key], row[f"{key}_sem_over_seeds"] = mean_sem([r.get(key) for r in per_seed])
             rows.append(row)
     head = "| method | setting | seeds | " + " | ".join(c for c, _, _ in METRICS) + " | route shares (± s.e. over seeds) | routes (all seeds) |"
-    used = sum(1 for k, v in demos["route_counts"].items() if v and k not in ("mixed", "none"))
+    used = len(_demonstrated_routes(demos))
     lines = [f"demonstrations: {_hist(demos['route_counts'])} ({used} routes, "
              f"{demos['route_entropy_bits']:.2f} bits)", "", head, "|" + " --- |" * (len(METRICS) + 5)]  # fmt: skip
     for r in rows:
@@ -85,12 +85,14 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
     of the main table), so this is where a difference between couplings is read. Route shares are per
     demonstrated route, a fixed route rather than each run's rarer one, so a seed that swaps routes shows.
     """
-    routes = [k for k, v in demos["route_counts"].items() if v and k not in ("mixed", "none")]
+    routes = _demonstrated_routes(demos)
     base = {s: e for (m, s), e in evals.items() if m == "independent"}
     rows = []
     for method in sorted({m for m, _ in evals} - {"independent"}, key=list(METHODS).index):
         seeds = sorted(s for m, s in evals if m == method and s in base)
-        for i, first in enumerate(base[seeds[0]]["results"] if seeds else []):
+        if not seeds:
+            continue
+        for i, first in enumerate(base[seeds[0]]["results"]):
             pairs = [(evals[(method, s)]["results"][i], base[s]["results"][i]) for s in seeds]
             row = {"method": method, "baseline": "independent", "setting": f"{first['solver']} {first['nfe_setting']}",
                    "seeds": seeds}  # fmt: skip
@@ -109,6 +111,10 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
         cells += [mean_sem_cell(*r["route_shares"][k], "{:.2f}", signed=True) for k in routes]
         lines.append(f"| {r['method']} | {r['setting']} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
     return rows, "\n".join(lines) + "\n"
+
+
+def _demonstrated_routes(demos: dict) -> list[str]:
+    return [k for k, v in demos["route_counts"].items() if v and k not in ("mixed", "none")]
 
 
 def _share(result: dict, route: str) -> float:
@@ -207,7 +213,8 @@ def main() -> None:
     demo_meta = json.loads((demos / "maze_demos.json").read_text())
     rows, table = summarise(evals, demo_meta)
     differences, paired_table = paired(evals, demo_meta)
-    table += "\n" + paired_table if paired_table else ""
+    if paired_table:
+        table += "\n" + paired_table
     a.out.mkdir(parents=True, exist_ok=True)
     header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}, objective {a.objective}, {steps} steps, "
               f"{a.rollouts} rollouts per setting from env seed {a.eval_seed}; mean ± s.e. over training seeds\n\n")  # fmt: skip
