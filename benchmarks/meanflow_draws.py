@@ -9,16 +9,14 @@ draws. No training: a table of the draws' tails.
 
 import argparse
 
-from lerobot_cot.core.objectives.meanflow import interval_tail_probabilities
+from lerobot_cot.core.objectives.meanflow import NAMED_DRAWS, interval_tail_probabilities
 
-DRAWS = {
-    "default (paired 0.4 / 1.0, 75 % t = r)": dict(equal_fraction=0.75),
-    "MP1 (paired 0.4 / 1.0, 50 % t = r)": dict(equal_fraction=0.5),
-    "py-meanflow (separate 0.6 / 1.6 and 4.0 / 1.6, 25 % t = r)": dict(
-        draw="separate", mean=0.6, std=1.6, end_mean=4.0, end_std=1.6, equal_fraction=0.25
-    ),
-    "uniform (25 % t = r)": dict(draw="uniform", equal_fraction=0.25),
-    "default + 10 % whole intervals": dict(equal_fraction=0.75, whole_fraction=0.1),
+LABELS = {
+    "default": "default (paired 0.4 / 1.0, 75 % t = r)",
+    "mp1": "MP1 (paired 0.4 / 1.0, 50 % t = r)",
+    "separate": "py-meanflow (separate 0.6 / 1.6 and 4.0 / 1.6, 25 % t = r)",
+    "uniform": "uniform (25 % t = r)",
+    "whole": "default + 10 % whole intervals",
 }
 
 
@@ -29,9 +27,9 @@ def main() -> None:
     a = p.parse_args()
     rows = 100_000 if a.quick else a.rows
     print(f"| draw ({rows:,} rows) | P(h > 0.9) | P(h > 0.5) |\n| --- | ---: | ---: |")
-    for name, kw in DRAWS.items():
-        tail = interval_tail_probabilities(rows, **kw)
-        print(f"| {name} | {tail[0.9]:.2g} | {tail[0.5]:.3g} |")
+    for name, options in NAMED_DRAWS.items():
+        tail = interval_tail_probabilities(rows, **options)
+        print(f"| {LABELS[name]} (`{name}`) | {tail[0.9]:.2g} | {tail[0.5]:.3g} |")
 
 
 if __name__ == "__main__":

@@ -41,7 +41,9 @@ from lerobot_cot.core.condition_coupler import ConditionCoupler, fit_coupler
 from lerobot_cot.core.coupling import couple
 from lerobot_cot.core.flow import flow_matching_loss, interpolate
 from lerobot_cot.core.objectives import objective_loss, sampling_step
+from lerobot_cot.core.objectives.meanflow import NAMED_DRAWS
 from lerobot_cot.core.solvers import integrate
+from lerobot_cot.core.teacher import teacher_endpoints
 
 METHODS = {"CFM": "independent", "OT-CFM": "ot", "COT-CFM": "cot"}
 SHORTCUT_FINEST = 128  # M: the finest shortcut step 1/M, as the policy's default
@@ -363,10 +365,13 @@ def plot(models: dict, out: Path) -> None:
 
 def report(out: Path) -> str:
     """Merge every ``results_<task>.json`` under ``out`` into ``table.md`` and ``toy.png``."""
-    results, steps, ks, objectives = [], {}, {}, {}
+    results, steps, ks, objectives, students = [], {}, {}, {}, {}
     for f in sorted(out.glob("results_*.json")):  # a task may have a main file and a sweep-only file
         d = json.loads(f.read_text())
         results += d["runs"]
+        if d.get("students"):  # students of the teachers (--students)
+            students.setdefault(d["task"], {})[d["steps"]] = d["students"]
+            continue
         if d.get("objectives"):  # an objective run (--objectives): its own table, its own step count
             objectives.setdefault(d["task"], {})[d["steps"]] = d["objectives"]
             continue
@@ -380,9 +385,9 @@ def report(out: Path) -> str:
         ks.setdefault(d["task"], [])
     summary = summarise(results)
     lines = []
-    for task in {**steps, **objectives}:
+    for task in {**steps, **objectives, **students}:
         st, kst, seeds = steps.get(task, (0, 0, 0))
-        if task not in steps:  # objective runs only
+        if task not in steps:  # objective or student runs only
             lines += [f"## {task}"]
             ks.setdefault(task, [])
         lines += [] if task not in steps else [f"## {task}: {st} training steps, batch 256, {seeds} seed(s)"]
@@ -399,6 +404,9 @@ def report(out: Path) -> str:
         for ost, objs in sorted(objectives.get(task, {}).items()):
             lines += ["", f"Objectives ({ost} steps; conditional W2^2, mean ± sd over seeds; the flow rows "
                       f"are the table above where the steps match):", "", objective_table(summary, task, ost, objs), ""]  # fmt: skip
+        for sst, labels in sorted(students.get(task, {}).items()):
+            lines += ["", f"Students of the teachers ({sst} steps on {POOL:,} pairs of each teacher's dopri5 "
+                      f"endpoints; conditional W2^2, mean ± sd over seeds):", "", student_table(summary, task, sst, labels), ""]  # fmt: skip
     text = "\n".join(lines) + "\n"
     (out / "table.md").write_text(text)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -416,13 +424,31 @@ def report(out: Path) -> str:
 
 
 def objective_options(label: str) -> tuple[str, dict]:
-    """``"meanflow@0.5"`` -> ("meanflow", {"equal_fraction": 0.5}); other labels take the defaults."""
+    """An objective label -> (objective, its keyword options):
+
+    - ``"meanflow@0.5"``: ``meanflow_equal_fraction`` 0.5; ``"meanflow@separate"``: a named interval draw
+      of ``core.objectives.meanflow.NAMED_DRAWS``; ``"meanflow@p0.5"``: the adaptive weight's power 0.5;
+    - ``"regression"``: the one-step regression onto the endpoint, ``flow`` with ``time_sampling="zero"``;
+    - other labels take the objective's defaults (shortcut's finest step as the policy's).
+    """
     name, _, arg = label.partition("@")
+    if name == "regression" and not arg:
+        return "flow", {"time_sampling": "zero"}
     if arg:
         if name != "meanflow":
-            raise SystemExit(f"--objectives: only meanflow takes @<equal_fraction>, got {label!r}")
+            raise SystemExit(f"--objectives: only meanflow takes @<option>, got {label!r}")
+        if arg in NAMED_DRAWS:
+            return name, dict(NAMED_DRAWS[arg])
+        if arg.startswith("p"):
+            return name, {"loss_power": float(arg[1:])}
         return name, {"equal_fraction": float(arg)}
     return name, ({"finest_steps": SHORTCUT_FINEST} if name == "shortcut" else {})
+
+
+def finished_runs(path: Path) -> tuple[list[dict], set[tuple]]:
+    """The runs a results file holds and their (method, objective, seed) keys: runs resume per run."""
+    done = json.loads(path.read_text())["runs"] if path.exists() else []
+    return done, {(r["method"], r["objective"], r["seed"]) for r in done}
 
 
 def run_objectives(a: argparse.Namespace) -> None:
@@ -434,8 +460,7 @@ def run_objectives(a: argparse.Namespace) -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     for task in ["moons"] if a.quick else a.tasks.split(","):
         path = a.out / f"results_{task}_objectives_{steps}.json"
-        done = json.loads(path.read_text())["runs"] if path.exists() else []  # resumable per run
-        have = {(r["method"], r["objective"], r["seed"]) for r in done}
+        done, have = finished_runs(path)
         for label in labels:
             objective, options = objective_options(label)
             for method in METHODS:
@@ -451,6 +476,114 @@ def run_objectives(a: argparse.Namespace) -> None:
                     objs = list(dict.fromkeys(r["objective"] for r in done))
                     payload = {"task": task, "steps": steps, "seeds": seeds, "objectives": objs, "runs": done}
                     path.write_text(json.dumps(payload, indent=1))
+
+
+# ---- students of a teacher (the ``teacher`` coupling) --------------------------------------------
+
+TEACHERS = ("CFM", "COT-CFM")  # the committed 50,000-step flow runs (seed 0), model_<task>_<method>.pt
+POOL = 100_000  # pairs per (task, teacher, seed): the toys' data is endless, so the pairs are made once
+
+
+def teacher_pool(task: Task, teacher: MLP, seed: int) -> tuple[Tensor, Tensor, Tensor, int]:
+    """``(c, x0, T(x0 | c))`` for ``POOL`` fresh draws: the teacher's dopri5 endpoints (its best sampler
+    here), made once, and the network evaluations they took."""
+    g = torch.Generator().manual_seed(30_000 + seed)
+    c, x0 = task.conditions(POOL, g), task.source(POOL, g)
+    x1, nfe = teacher_endpoints(lambda t, x: teacher(t, x, c), x0, "dopri5", 1, clip=False)
+    return c, x0, x1, nfe
+
+
+def train_student(
+    task: Task, teacher: MLP, pool: tuple[Tensor, Tensor, Tensor], seed: int, steps: int, label: str,
+    batch: int = 256,
+) -> MLP:
+    """A student on the teacher's pairs; a ``flow`` student (reflow, the regression) starts from the
+    teacher's weights, as the policy's ``teacher_init``; the others, with their second time input, fresh."""
+    objective, options = objective_options(label)
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    model = MLP(task.dim, second_time=objective != "flow")
+    if objective == "flow":
+        model.load_state_dict(teacher.state_dict())
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    c_all, x0_all, x1_all = pool
+    for _ in range(steps):
+        i = torch.randint(c_all.shape[0], (batch,), generator=g)
+        c, x0, x1 = c_all[i], x0_all[i], x1_all[i]
+
+        def f(x: Tensor, t: Tensor, s: Tensor, c: Tensor = c) -> Tensor:
+            return model(t, x, c[: x.shape[0]], s)
+
+        loss = objective_loss(objective, f, x0, x1, generator=g, **options).losses.mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model
+
+
+def load_teacher(out: Path, task: str, method: str) -> MLP:
+    path = out / f"model_{task}_{method}.pt"
+    if not path.exists():
+        raise SystemExit(f"--students: no teacher {path}; train it with `toy.py --tasks {task}` first")
+    teacher = MLP(TASKS[task].dim)
+    teacher.load_state_dict(torch.load(path))
+    return teacher.eval()
+
+
+def run_students(a: argparse.Namespace) -> None:
+    """Every label of ``--students`` on the pairs of each teacher, ``--seeds`` seeds; the teachers'
+    own rows (same evaluation seeds) beside them. One json per task, resumable per run."""
+    torch.set_num_threads(1)
+    steps = a.steps or (300 if a.quick else 10_000)
+    seeds = 1 if a.quick else a.seeds
+    labels = a.students.split(",")
+    a.out.mkdir(parents=True, exist_ok=True)
+    for task_name in ["moons"] if a.quick else a.tasks.split(","):
+        task = TASKS[task_name]
+        path = a.out / f"results_{task_name}_students_{steps}.json"
+        done, have = finished_runs(path)
+        for method in TEACHERS:
+            teacher = load_teacher(a.teachers or a.out, task_name, method)
+            for seed in range(seeds):
+                todo = [label for label in ["teacher", *labels] if (f"teacher:{method}", label, seed) not in have]
+                if not todo:
+                    continue
+                t0 = time.perf_counter()
+                c, x0, x1, pool_nfe = teacher_pool(task, teacher, seed)
+                pool_s = time.perf_counter() - t0
+                for label in todo:
+                    t0 = time.perf_counter()
+                    if label == "teacher":
+                        model, objective = teacher, "flow"
+                    else:
+                        model = train_student(task, teacher, (c, x0, x1), seed, steps, label)
+                        objective = objective_options(label)[0]
+                    res = evaluate(model, task, seed, objective)
+                    res["train_s"] = time.perf_counter() - t0
+                    done.append({"task": task_name, "method": f"teacher:{method}", "k": 0, "steps": steps,
+                                 "seed": seed, "objective": label, "pool_nfe": pool_nfe,
+                                 "pool_s": round(pool_s, 2), "metrics": res})  # fmt: skip
+                    print(json.dumps(done[-1]), flush=True)
+                    payload = {"task": task_name, "steps": steps, "seeds": seeds, "pool": POOL,
+                               "students": list(dict.fromkeys(r["objective"] for r in done)), "runs": done}  # fmt: skip
+                    path.write_text(json.dumps(payload, indent=1))
+
+
+def student_table(summary: dict, task: str, steps: int, labels: list[str]) -> str:
+    """Conditional W2^2 of each teacher's own row and its students, mean ± sd over seeds."""
+    rows = ["| teacher | student | seeds | euler NFE 1 | euler NFE 2 | dopri5 (NFE) |",
+            "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for method in TEACHERS:
+        for label in labels:
+            s = summary.get(f"{task}/teacher:{method}/0/{steps}" + ("" if label == "flow" else f"/{label}"))
+            if s is None:
+                continue
+            cells = [f"{s[x]['conditional'][0]:.3f} ± {s[x]['conditional'][1]:.3f}" for x in ("euler1", "euler2")]
+            d = s["dopri5"]["conditional"]
+            name = "(the teacher itself)" if label == "teacher" else label
+            rows.append(f"| {method} | {name} | {s['seeds']} | {' | '.join(cells)} | {d[0]:.3f} ± {d[1]:.3f} "
+                        f"({s['dopri5']['nfe'][0]:.0f}) |")  # fmt: skip
+    return "\n".join(rows)
 
 
 def main() -> None:
@@ -473,9 +606,20 @@ def main() -> None:
         "'meanflow@0.5' sets meanflow_equal_fraction (the share of rows with r = t). Written to "
         "results_<task>_objectives_<steps>.json",
     )  # fmt: skip
+    p.add_argument(
+        "--students", default="",
+        help="objective labels to train on the pairs of each teacher (the committed CFM and COT-CFM models "
+        "under --teachers), e.g. flow,regression,shortcut,meanflow,meanflow@separate; written to "
+        "results_<task>_students_<steps>.json",
+    )  # fmt: skip
+    p.add_argument("--teachers", type=Path, default=None, help="folder of model_<task>_<method>.pt (default: --out)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/toy"))
     a = p.parse_args()
     if a.report:
+        print(report(a.out))
+        return
+    if a.students:
+        run_students(a)
         print(report(a.out))
         return
     if a.objectives:

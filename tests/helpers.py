@@ -300,4 +300,5 @@ BAD_VALUES = [
     ("meanflow_time_std", 0.0),
     ("meanflow_loss_power", -1.0),
     ("meanflow_loss_eps", 0.0),
+    ("meanflow_loss_reduction", "total"),
 ]

@@ -9,6 +9,7 @@ machine a wide margin while still failing a rollout that stalls or sends nothing
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -160,6 +161,44 @@ def test_sync_rollout_runs_a_meanflow_checkpoint_at_one_step_and_rtc_refuses_it(
     assert "Real-Time Chunking supports objective='flow' only" in refused_rtc_rollout(env, ckpt, "euler")
 
 
+@pytest.fixture(scope="module")
+def student_checkpoint(checkpoint):
+    """A one-step regression student (coupling=teacher, time_sampling=zero) of the tiny policy above,
+    whose teacher (a copy of that checkpoint) is deleted: deployment needs only the student."""
+    tmp, env, trained = checkpoint
+    teacher = tmp / "teacher_copy"
+    shutil.copytree(trained, teacher)
+    run(
+        [
+            str(BIN / "lerobot-train"), "--policy.type=cot", "--policy.coupling=teacher",
+            f"--policy.teacher_path={teacher}", "--policy.teacher_solver=euler",
+            "--policy.teacher_num_inference_steps=2", "--policy.time_sampling=zero",
+            "--policy.solver=euler", "--policy.num_inference_steps=1",
+            "--dataset.repo_id=local/pointmaze_two_routes", f"--dataset.root={tmp / 'demos'}",
+            "--policy.push_to_hub=false", "--policy.device=cpu", "--wandb.enable=false", "--steps=3",
+            "--batch_size=8", "--save_freq=3", "--num_workers=0", f"--output_dir={tmp / 'out_student'}", *SMALL_ARGS,
+        ],
+        env,
+    )  # fmt: skip
+    ckpt = tmp / "out_student" / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((ckpt / "config.json").read_text())["teacher_path"] == str(teacher)
+    shutil.rmtree(teacher)
+    return tmp, env, ckpt
+
+
+def test_sync_and_rtc_rollouts_run_a_student_at_one_step(student_checkpoint):
+    """A student's checkpoint deploys without its teacher: sync inference at its one step, and Real-Time
+    Chunking's guided sampler at one evaluation (a flow objective, so RTC applies as for any flow)."""
+    tmp, env, ckpt = student_checkpoint
+    out, actions, summary = rollout(tmp, env, ckpt, "sync_student", "--inference.type=sync")
+    assert "Rollout finished" in out
+    check_actions_per_tick(actions, summary)
+    out, actions, summary = rollout(tmp, env, ckpt, "rtc_student", "--inference.type=rtc",
+                                    "--inference.rtc.execution_horizon=8")  # fmt: skip
+    assert "Rollout finished" in out and "RTC inference error" not in out
+    check_actions_per_tick(actions, summary)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -172,6 +211,10 @@ def test_async_policy_server_serves_the_robot_client(checkpoint):
 
 def test_async_policy_server_serves_a_meanflow_checkpoint(meanflow_checkpoint):
     serve_robot_client(*meanflow_checkpoint, "async_meanflow.jsonl")
+
+
+def test_async_policy_server_serves_a_student_without_its_teacher(student_checkpoint):
+    serve_robot_client(*student_checkpoint, "async_student.jsonl")
 
 
 # The robot client imports this (a sitecustomize.py first on its PYTHONPATH): SIGUSR1 writes every

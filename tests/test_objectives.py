@@ -139,6 +139,25 @@ def test_meanflow_interval_rows_and_loss():
     assert torch.allclose(out.losses, e / (e + 1e-3))  # the adaptive weight 1 / (e + c)^p
 
 
+def test_meanflow_adaptive_weight_on_the_per_sample_sum():
+    """``loss_reduction="sum"`` (py-meanflow's): the weight sees the sum of a sample's squared errors, over
+    the kept steps only when a mask drops padded ones; an unknown reduction is one line."""
+    g = torch.Generator().manual_seed(4)
+    x0, x1 = torch.randn(6, 4, 2, generator=g), torch.rand(6, 4, 2, generator=g)
+    wrong = lambda z, rr, h: torch.zeros_like(z)  # noqa: E731
+    sq = (x1 - x0).pow(2)
+    e = sq.flatten(1).sum(1)
+    out = meanflow_loss(wrong, x0, x1, equal_fraction=1.0, loss_power=0.75, loss_reduction="sum", generator=g)
+    torch.testing.assert_close(out.losses, e / (e + 1e-3) ** 0.75)
+    mask = torch.ones(6, 4, dtype=torch.bool)
+    mask[:, 3] = False
+    out = meanflow_loss(wrong, x0, x1, mask, equal_fraction=1.0, loss_power=0.75, loss_reduction="sum", generator=g)
+    kept = sq[:, :3].flatten(1).sum(1)
+    torch.testing.assert_close(out.losses, kept / (kept + 1e-3) ** 0.75)
+    with pytest.raises(ValueError, match=r"^meanflow_loss_reduction must be one of \('mean', 'sum'\)"):
+        meanflow_loss(wrong, x0, x1, loss_reduction="total")
+
+
 def test_meanflow_loss_regresses_onto_the_jvp_target_on_its_first_rows():
     """With rows r < t the loss is the weighted error against ``meanflow_target`` on exactly the first
     ``B - round(equal_fraction B)`` rows and against ``v`` on the rest."""

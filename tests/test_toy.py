@@ -61,3 +61,54 @@ def test_single_cluster_cot_is_ot_cfm():
     cot_model = toy.train(task, "COT-CFM", seed=1, steps=30, k=1)
     for p, q in zip(ot_model.parameters(), cot_model.parameters(), strict=True):
         assert torch.allclose(p, q, atol=1e-6)
+
+
+def _pool(task, teacher, n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    c, x0 = task.conditions(n, g), task.source(n, g)
+    x1, _ = toy.teacher_endpoints(lambda t, x: teacher(t, x, c), x0, "dopri5", 1, clip=False)
+    return c, x0, x1
+
+
+def test_regression_student_learns_the_teachers_one_step_map():
+    """The one-step regression on a teacher's pairs: its single euler step lands on the teacher's dopri5
+    endpoints, far closer than the teacher's own single step (which it starts from)."""
+    task = toy.TASKS["moons"]
+    torch.manual_seed(3)
+    teacher = toy.train(task, "CFM", seed=3, steps=200)
+    c, x0, x1 = _pool(task, teacher, 4096)
+
+    def one_step_error(model):
+        with torch.no_grad():
+            return float((x0 + model(torch.zeros(len(c)), x0, c) - x1).pow(2).sum(1).mean())
+
+    start = toy.train_student(task, teacher, (c, x0, x1), seed=0, steps=0, label="regression")
+    for p, q in zip(start.parameters(), teacher.parameters(), strict=True):
+        assert torch.equal(p, q)  # a flow student starts from the teacher's weights
+    student = toy.train_student(task, teacher, (c, x0, x1), seed=0, steps=400, label="regression")
+    assert one_step_error(student) < 0.3 * one_step_error(teacher)
+    fresh = toy.train_student(task, teacher, (c, x0, x1), seed=0, steps=0, label="shortcut")
+    assert fresh.second_time  # shortcut / MeanFlow students have a second time input: no weights to take
+
+
+def test_students_mode_reports_each_teacher_and_resumes(tmp_path):
+    """`toy.py --students`: a row per teacher x label (the teacher's own row too) and a rerun trains
+    nothing again; a missing teacher is one line."""
+    for method in toy.TEACHERS:
+        torch.save(toy.MLP(2).state_dict(), tmp_path / f"model_moons_{method}.pt")
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "toy.py"), "--quick", "--steps", "20", "--students",
+           "regression", "--out", str(tmp_path)]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert sorted((r["method"], r["objective"]) for r in rows) == sorted(
+        (f"teacher:{m}", label) for m in toy.TEACHERS for label in ("teacher", "regression")
+    )
+    assert all(r["pool_nfe"] > 1 for r in rows)  # dopri5 endpoints
+    table = (tmp_path / "table.md").read_text()
+    assert "| COT-CFM | regression | 1 |" in table and "| CFM | (the teacher itself) | 1 |" in table
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and not [x for x in again.stdout.splitlines() if x.startswith("{")]
+    (tmp_path / "model_moons_CFM.pt").unlink()
+    with pytest.raises(SystemExit, match="no teacher .*model_moons_CFM.pt"):
+        toy.load_teacher(tmp_path, "moons", "CFM")

@@ -21,7 +21,7 @@ from lerobot.utils.constants import OBS_STATE
 
 from lerobot_cot.core.coupling import BLOCK_SCALINGS, COUPLINGS, GAMMA_RULES
 from lerobot_cot.core.objectives import OBJECTIVES, TIME_SAMPLINGS, check_objective_sampling
-from lerobot_cot.core.objectives.meanflow import INTERVAL_DRAWS
+from lerobot_cot.core.objectives.meanflow import INTERVAL_DRAWS, LOSS_REDUCTIONS
 from lerobot_cot.core.solvers import SOLVERS, check_solver
 from lerobot_cot.policy.rtc import CotRTCConfig, check_rtc_config
 
@@ -93,6 +93,7 @@ FIELD_RANGES: dict[str, str] = {
     "meanflow_whole_fraction": "a float in [0, 1 - meanflow_equal_fraction]",
     "meanflow_loss_power": "a finite float >= 0",
     "meanflow_loss_eps": "a finite float > 0",
+    "meanflow_loss_reduction": f"one of {list(LOSS_REDUCTIONS)}",
 }
 
 
@@ -235,6 +236,8 @@ class CotConfig(PreTrainedConfig):
             step itself (rows the logit-normal draws almost never reach).
         meanflow_loss_power, meanflow_loss_eps: The adaptive loss weight ``1 / (e + eps)^power`` of each
             sample's squared error ``e`` (detached).
+        meanflow_loss_reduction: ``e`` is the ``mean`` of a sample's squared errors (MP1, power 0.5) or
+            their ``sum`` (py-meanflow, power 0.75).
 
     AdaFlow baseline (Hu et al., 2024; docs/guide.md):
         adaflow: Add AdaFlow's variance head (a 2-layer MLP on the U-Net's mid-block features) and train
@@ -338,6 +341,7 @@ class CotConfig(PreTrainedConfig):
     meanflow_whole_fraction: float = 0.0
     meanflow_loss_power: float = 1.0
     meanflow_loss_eps: float = 1e-3
+    meanflow_loss_reduction: str = "mean"
 
     # AdaFlow baseline
     adaflow: bool = False
@@ -471,6 +475,7 @@ class CotConfig(PreTrainedConfig):
                 and math.isfinite(self.meanflow_loss_power)
                 and self.meanflow_loss_power >= 0,
                 "meanflow_loss_eps": finite_pos(self.meanflow_loss_eps),
+                "meanflow_loss_reduction": self.meanflow_loss_reduction in LOSS_REDUCTIONS,
             }
         )
         return checks

@@ -643,7 +643,7 @@ class CotPolicy(PreTrainedPolicy):
                     "time_std": cfg.meanflow_time_std, "time_draw": cfg.meanflow_time_draw,
                     "end_mean": cfg.meanflow_end_mean, "end_std": cfg.meanflow_end_std,
                     "whole_fraction": cfg.meanflow_whole_fraction, "loss_power": cfg.meanflow_loss_power,
-                    "loss_eps": cfg.meanflow_loss_eps}  # fmt: skip
+                    "loss_eps": cfg.meanflow_loss_eps, "loss_reduction": cfg.meanflow_loss_reduction}  # fmt: skip
         target_f = None  # the current weights
         if cfg.shortcut_target == "ema" and self.ema_model is not None:
             target_f = ema_target_fn(self.ema_model, batch)

@@ -40,6 +40,15 @@ def masked_sq_error(pred: Tensor, target: Tensor, mask: Tensor | None = None) ->
     return (err * m).flatten(1).sum(1) / m.flatten(1).sum(1).clamp_min(1.0)
 
 
+def kept_numbers(pred: Tensor, mask: Tensor | None = None) -> Tensor:
+    """How many numbers of each sample :func:`masked_sq_error` averages over, (B,) in ``pred``'s dtype."""
+    per_sample = pred[0].numel()
+    if mask is None:
+        return torch.full((pred.shape[0],), float(per_sample), dtype=pred.dtype, device=pred.device)
+    per_step = per_sample // mask.shape[1]
+    return (mask.to(pred.dtype).sum(1) * per_step).clamp_min(1.0)
+
+
 def full_like_batch(x: Tensor, value: float) -> Tensor:
     """A (B,) tensor of ``value`` in ``x``'s dtype and device."""
     return torch.full((x.shape[0],), value, dtype=x.dtype, device=x.device)

@@ -37,7 +37,8 @@ is ``paired`` (0.4, 1.0) with ``equal_fraction = 0.5``; py-meanflow's separate d
 ``equal_fraction = 0.25``. :func:`interval_tail_probabilities` gives how often each draws a long interval
 (``python benchmarks/meanflow_draws.py``): the default draws ``h > 0.9`` about once in a million rows.
 Loss: per-sample squared error ``e`` weighted by ``1 / (e + c)^p`` (detached), the references'
-adaptive weight.
+adaptive weight; ``e`` is the mean over the sample's numbers by default (MP1's; py-meanflow takes the
+sum, ``loss_reduction="sum"``).
 """
 
 from __future__ import annotations
@@ -47,9 +48,21 @@ from torch import Tensor
 
 from lerobot_cot.core.flow import interpolate, target_velocity
 
-from .common import ObjectiveOutput, VelocityNet, bcast, masked_sq_error
+from .common import ObjectiveOutput, VelocityNet, bcast, kept_numbers, masked_sq_error
 
 INTERVAL_DRAWS = ("paired", "separate", "uniform")
+LOSS_REDUCTIONS = ("mean", "sum")
+
+# The references' interval draws in this project's direction, as ``meanflow_loss`` keyword options (the
+# policy's ``meanflow_*`` fields of the same names); the module docstring derives each.
+NAMED_DRAWS: dict[str, dict] = {
+    "default": {"equal_fraction": 0.75},
+    "mp1": {"equal_fraction": 0.5},
+    "separate": {"time_draw": "separate", "time_mean": 0.6, "time_std": 1.6, "end_mean": 4.0, "end_std": 1.6,
+                 "equal_fraction": 0.25},  # py-meanflow's
+    "uniform": {"time_draw": "uniform", "equal_fraction": 0.25},
+    "whole": {"equal_fraction": 0.75, "whole_fraction": 0.1},
+}  # fmt: skip
 
 
 def sample_interval(
@@ -92,9 +105,13 @@ def sample_interval(
 
 
 def interval_tail_probabilities(rows: int = 2_000_000, lengths: tuple[float, ...] = (0.9, 0.5), seed: int = 0,
-                                **draw: object) -> dict[float, float]:  # fmt: skip
+                                **options: object) -> dict[float, float]:  # fmt: skip
     """The share of rows whose interval ``h = t - r`` exceeds each of ``lengths``, over ``rows`` draws of
-    :func:`sample_interval` with the keyword arguments ``draw`` (one batch of ``rows``)."""
+    :func:`sample_interval` (one batch of ``rows``); ``options`` are ``meanflow_loss``'s draw options
+    (``equal_fraction``, ``time_mean``, ``time_std``, ``time_draw``, ``end_mean``, ``end_std``,
+    ``whole_fraction``), so a :data:`NAMED_DRAWS` entry passes as it is."""
+    renamed = {"time_mean": "mean", "time_std": "std", "time_draw": "draw"}
+    draw = {renamed.get(k, k): v for k, v in options.items()}
     r, t = sample_interval(rows, "cpu", generator=torch.Generator().manual_seed(seed), **draw)
     h = (t - r).double()
     return {length: float((h > length).double().mean()) for length in lengths}
@@ -128,6 +145,7 @@ def meanflow_loss(
     whole_fraction: float = 0.0,
     loss_power: float = 1.0,
     loss_eps: float = 1e-3,
+    loss_reduction: str = "mean",
     generator: torch.Generator | None = None,
 ) -> ObjectiveOutput:
     """Per-sample MeanFlow losses.
@@ -137,7 +155,14 @@ def meanflow_loss(
     ``(t - r) du/dr`` is zero and the target is ``v``). One JVP with gradient would give both at once but
     keeps the tangent pass in the autograd graph and spends it on every row. ``f`` must be a plain function
     of its inputs and the module's weights: ``torch.func.jvp`` refuses a DDP wrapper (the policy passes its inner model).
+
+    ``loss_reduction``: the per-sample error ``e`` the adaptive weight sees, the mean of the squared
+    errors over the sample's numbers (MP1, p = 0.5) or their sum (py-meanflow, p = 0.75). With ``p < 1``
+    the sum scales the gradient by ``D^(1 - p)`` (``D`` numbers per sample); with ``p = 1`` both give
+    about ``grad e / e``.
     """
+    if loss_reduction not in LOSS_REDUCTIONS:
+        raise ValueError(f"meanflow_loss_reduction must be one of {LOSS_REDUCTIONS}, got {loss_reduction!r}.")
     b = x1.shape[0]
     r, t = sample_interval(b, x1.device, equal_fraction=equal_fraction, mean=time_mean, std=time_std,
                            draw=time_draw, end_mean=end_mean, end_std=end_std, whole_fraction=whole_fraction,
@@ -152,5 +177,7 @@ def meanflow_loss(
     if n:
         target = torch.cat([meanflow_target(f, z[:n], r[:n], t[:n], v[:n]), v[n:]])
     err = masked_sq_error(u, target, mask)
+    if loss_reduction == "sum":
+        err = err * kept_numbers(u, mask)
     weight = (err.detach() + loss_eps) ** -loss_power
     return ObjectiveOutput(err * weight, {"mse": float(err.detach().mean())})
