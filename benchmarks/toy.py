@@ -141,7 +141,8 @@ def train(
     objective: str = "flow", options: dict | None = None,
 ) -> MLP:
     """``objective`` != "flow" trains through core.objectives (its self-consistency targets, if any, from
-    the current weights: the toy keeps no EMA); "flow" is the original loop, step for step."""
+    the current weights: the toy keeps no EMA), and so does "flow" with options (the regression's t = 0);
+    "flow" without options is the original loop, step for step."""
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     g_pair = torch.Generator().manual_seed(seed + 1)  # own stream: every method sees the same data
@@ -154,7 +155,7 @@ def train(
         x0 = task.source(batch, g)
         cond = coupler(None, [c[:, None]])[0] if coupler is not None else None
         x0 = couple(x0, x1, METHODS[method], c1=cond, gamma=gamma, generator=g_pair).x0
-        if objective == "flow":
+        if objective == "flow" and not options:
             t = torch.rand(batch, generator=g)
             loss = flow_matching_loss(model(t, interpolate(x0, x1, t), c), x0, x1)
         else:
@@ -365,12 +366,13 @@ def plot(models: dict, out: Path) -> None:
 
 def report(out: Path) -> str:
     """Merge every ``results_<task>.json`` under ``out`` into ``table.md`` and ``toy.png``."""
-    results, steps, ks, objectives, students = [], {}, {}, {}, {}
+    results, steps, ks, objectives, students, pools = [], {}, {}, {}, {}, {}
     for f in sorted(out.glob("results_*.json")):  # a task may have a main file and a sweep-only file
         d = json.loads(f.read_text())
         results += d["runs"]
         if d.get("students"):  # students of the teachers (--students)
             students.setdefault(d["task"], {})[d["steps"]] = d["students"]
+            pools[(d["task"], d["steps"])] = d["pool"]
             continue
         if d.get("objectives"):  # an objective run (--objectives): its own table, its own step count
             objectives.setdefault(d["task"], {})[d["steps"]] = d["objectives"]
@@ -405,7 +407,7 @@ def report(out: Path) -> str:
             lines += ["", f"Objectives ({ost} steps; conditional W2^2, mean ± sd over seeds; the flow rows "
                       f"are the table above where the steps match):", "", objective_table(summary, task, ost, objs), ""]  # fmt: skip
         for sst, labels in sorted(students.get(task, {}).items()):
-            lines += ["", f"Students of the teachers ({sst} steps on {POOL:,} pairs of each teacher's dopri5 "
+            lines += ["", f"Students of the teachers ({sst} steps on {pools[(task, sst)]:,} pairs of each teacher's dopri5 "
                       f"endpoints; conditional W2^2, mean ± sd over seeds):", "", student_table(summary, task, sst, labels), ""]  # fmt: skip
     text = "\n".join(lines) + "\n"
     (out / "table.md").write_text(text)
@@ -436,12 +438,14 @@ def objective_options(label: str) -> tuple[str, dict]:
         return "flow", {"time_sampling": "zero"}
     if arg:
         if name != "meanflow":
-            raise SystemExit(f"--objectives: only meanflow takes @<option>, got {label!r}")
+            raise SystemExit(f"only meanflow takes @<option>, got {label!r}")
         if arg in NAMED_DRAWS:
             return name, dict(NAMED_DRAWS[arg])
-        if arg.startswith("p"):
-            return name, {"loss_power": float(arg[1:])}
-        return name, {"equal_fraction": float(arg)}
+        try:
+            return name, ({"loss_power": float(arg[1:])} if arg.startswith("p") else {"equal_fraction": float(arg)})
+        except ValueError:
+            raise SystemExit(f"{label!r}: meanflow@<option> takes a draw of {list(NAMED_DRAWS)}, "
+                             "p<power> or an equal fraction") from None  # fmt: skip
     return name, ({"finest_steps": SHORTCUT_FINEST} if name == "shortcut" else {})
 
 
@@ -536,7 +540,11 @@ def run_students(a: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     steps = a.steps or (300 if a.quick else 10_000)
     seeds = 1 if a.quick else a.seeds
-    labels = a.students.split(",")
+    labels = list(dict.fromkeys(a.students.split(",")))
+    if "teacher" in labels:
+        raise SystemExit("--students: 'teacher' is the teacher's own row, written always; not a student label")
+    for label in labels:
+        objective_options(label)  # a bad label stops before any training
     a.out.mkdir(parents=True, exist_ok=True)
     for task_name in ["moons"] if a.quick else a.tasks.split(","):
         task = TASKS[task_name]

@@ -12,6 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_config_reference_is_generated_from_cotconfig():
     page = (ROOT / "docs" / "configuration.md").read_text()
+    assert page.count(BEGIN) == 1 and page.count(END) == 1, "docs/configuration.md: one generated block"
     block = page[page.index(BEGIN) : page.index(END) + len(END)]
     assert block == render(), "docs/configuration.md is stale: paste `python -m lerobot_cot.policy.config_reference`"
 

@@ -53,6 +53,20 @@ def test_objectives_mode_resumes_and_reports(tmp_path):
     assert again.returncode == 0 and not [x for x in again.stdout.splitlines() if x.startswith("{")]
 
 
+def test_objective_labels_name_their_options_and_a_bad_one_is_one_line():
+    assert toy.objective_options("regression") == ("flow", {"time_sampling": "zero"})
+    assert toy.objective_options("meanflow@separate") == ("meanflow", toy.NAMED_DRAWS["separate"])
+    assert toy.objective_options("meanflow@p0.5") == ("meanflow", {"loss_power": 0.5})
+    assert toy.objective_options("meanflow@0.5") == ("meanflow", {"equal_fraction": 0.5})
+    with pytest.raises(SystemExit, match="meanflow@<option> takes a draw of"):
+        toy.objective_options("meanflow@seperate")
+    task = toy.TASKS["moons"]  # the regression label trains at t = 0 in the objectives mode too
+    torch.manual_seed(0)
+    plain = toy.train(task, "CFM", seed=1, steps=5)
+    zero = toy.train(task, "CFM", seed=1, steps=5, options={"time_sampling": "zero"})
+    assert any(not torch.equal(p, q) for p, q in zip(plain.parameters(), zero.parameters(), strict=True))
+
+
 def test_single_cluster_cot_is_ot_cfm():
     """K = 1 reduces COT to OT-CFM: same seed, same training, identical weights."""
     task = toy.TASKS["moons"]

@@ -42,11 +42,10 @@ def masked_sq_error(pred: Tensor, target: Tensor, mask: Tensor | None = None) ->
 
 def kept_numbers(pred: Tensor, mask: Tensor | None = None) -> Tensor:
     """How many numbers of each sample :func:`masked_sq_error` averages over, (B,) in ``pred``'s dtype."""
-    per_sample = pred[0].numel()
     if mask is None:
-        return torch.full((pred.shape[0],), float(per_sample), dtype=pred.dtype, device=pred.device)
-    per_step = per_sample // mask.shape[1]
-    return (mask.to(pred.dtype).sum(1) * per_step).clamp_min(1.0)
+        return torch.full((pred.shape[0],), float(pred[0].numel()), dtype=pred.dtype, device=pred.device)
+    m = mask.unsqueeze(-1).to(pred.dtype).expand_as(pred)  # the same broadcast as masked_sq_error's
+    return m.flatten(1).sum(1).clamp_min(1.0)
 
 
 def full_like_batch(x: Tensor, value: float) -> Tensor:

@@ -177,7 +177,8 @@ def meanflow_loss(
     if n:
         target = torch.cat([meanflow_target(f, z[:n], r[:n], t[:n], v[:n]), v[n:]])
     err = masked_sq_error(u, target, mask)
+    mse = float(err.detach().mean())
     if loss_reduction == "sum":
         err = err * kept_numbers(u, mask)
     weight = (err.detach() + loss_eps) ** -loss_power
-    return ObjectiveOutput(err * weight, {"mse": float(err.detach().mean())})
+    return ObjectiveOutput(err * weight, {"mse": mse})
