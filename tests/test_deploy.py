@@ -181,7 +181,9 @@ def student_checkpoint(checkpoint):
         env,
     )  # fmt: skip
     ckpt = tmp / "out_student" / "checkpoints" / "last" / "pretrained_model"
-    assert json.loads((ckpt / "config.json").read_text())["teacher_path"] == str(teacher)
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["teacher_path"] == str(teacher)
+    assert (cfg["solver"], cfg["num_inference_steps"], cfg["time_sampling"]) == ("euler", 1, "zero")  # its one step
     shutil.rmtree(teacher)
     return tmp, env, ckpt
 
