@@ -488,11 +488,11 @@ TEACHERS = ("CFM", "COT-CFM")  # the committed 50,000-step flow runs (seed 0), m
 POOL = 100_000  # pairs per (task, teacher, seed): the toys' data is endless, so the pairs are made once
 
 
-def teacher_pool(task: Task, teacher: MLP, seed: int) -> tuple[Tensor, Tensor, Tensor, int]:
-    """``(c, x0, T(x0 | c))`` for ``POOL`` fresh draws: the teacher's dopri5 endpoints (its best sampler
+def teacher_pool(task: Task, teacher: MLP, seed: int, n: int = POOL) -> tuple[Tensor, Tensor, Tensor, int]:
+    """``(c, x0, T(x0 | c))`` for ``n`` fresh draws: the teacher's dopri5 endpoints (its best sampler
     here), made once, and the network evaluations they took."""
     g = torch.Generator().manual_seed(30_000 + seed)
-    c, x0 = task.conditions(POOL, g), task.source(POOL, g)
+    c, x0 = task.conditions(n, g), task.source(n, g)
     x1, nfe = teacher_endpoints(lambda t, x: teacher(t, x, c), x0, "dopri5", 1, clip=False)
     return c, x0, x1, nfe
 

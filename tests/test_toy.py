@@ -21,14 +21,17 @@ import toy  # noqa: E402
 pytestmark = pytest.mark.slow  # trains toy flows
 
 
+def run_toy(*args: str) -> list[dict]:
+    """``benchmarks/toy.py ARGS``: it must succeed; the json rows it printed (one per finished run)."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "toy.py"), *args],
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+
+
 def test_quick_mode_cot_beats_cfm_and_ot_cfm_at_nfe1_on_moons(tmp_path):
     """`benchmarks/toy.py --quick`: conditional W2^2 at euler NFE 1, with margins."""
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "toy.py"), "--quick", "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    rows = run_toy("--quick", "--out", str(tmp_path))
     w2 = {r["method"]: r["metrics"]["euler1"]["conditional"] for r in rows}
     assert w2["COT-CFM"] < 0.7 * w2["CFM"], w2
     assert w2["COT-CFM"] < 0.5 * w2["OT-CFM"], w2
@@ -38,19 +41,15 @@ def test_quick_mode_cot_beats_cfm_and_ot_cfm_at_nfe1_on_moons(tmp_path):
 def test_objectives_mode_resumes_and_reports(tmp_path):
     """`toy.py --objectives`: every coupling trains the objective, the table gets its rows, and a rerun
     trains nothing again (the runs are kept per run)."""
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "toy.py"), "--quick", "--steps", "30", "--objectives",
-           "shortcut,meanflow@0.5", "--out", str(tmp_path)]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    args = ["--quick", "--steps", "30", "--objectives", "shortcut,meanflow@0.5", "--out", str(tmp_path)]
+    rows = run_toy(*args)
     assert sorted((r["objective"], r["method"]) for r in rows) == sorted(
         (o, m) for o in ("shortcut", "meanflow@0.5") for m in toy.METHODS
     )
     assert all(math.isfinite(r["metrics"]["euler1"]["conditional"]) for r in rows)
     table = (tmp_path / "table.md").read_text()
     assert "| meanflow@0.5 | COT-CFM | 1 |" in table and "| shortcut | CFM | 1 |" in table
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0 and not [x for x in again.stdout.splitlines() if x.startswith("{")]
+    assert not run_toy(*args)
 
 
 def test_objective_labels_name_their_options_and_a_bad_one_is_one_line():
@@ -77,20 +76,13 @@ def test_single_cluster_cot_is_ot_cfm():
         assert torch.allclose(p, q, atol=1e-6)
 
 
-def _pool(task, teacher, n, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    c, x0 = task.conditions(n, g), task.source(n, g)
-    x1, _ = toy.teacher_endpoints(lambda t, x: teacher(t, x, c), x0, "dopri5", 1, clip=False)
-    return c, x0, x1
-
-
 def test_regression_student_learns_the_teachers_one_step_map():
     """The one-step regression on a teacher's pairs: its single euler step lands on the teacher's dopri5
     endpoints, far closer than the teacher's own single step (which it starts from)."""
     task = toy.TASKS["moons"]
     torch.manual_seed(3)
     teacher = toy.train(task, "CFM", seed=3, steps=200)
-    c, x0, x1 = _pool(task, teacher, 4096)
+    c, x0, x1, _ = toy.teacher_pool(task, teacher, seed=0, n=4096)
 
     def one_step_error(model):
         with torch.no_grad():
@@ -110,19 +102,15 @@ def test_students_mode_reports_each_teacher_and_resumes(tmp_path):
     nothing again; a missing teacher is one line."""
     for method in toy.TEACHERS:
         torch.save(toy.MLP(2).state_dict(), tmp_path / f"model_moons_{method}.pt")
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "toy.py"), "--quick", "--steps", "20", "--students",
-           "regression", "--out", str(tmp_path)]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    args = ["--quick", "--steps", "20", "--students", "regression", "--out", str(tmp_path)]
+    rows = run_toy(*args)
     assert sorted((r["method"], r["objective"]) for r in rows) == sorted(
         (f"teacher:{m}", label) for m in toy.TEACHERS for label in ("teacher", "regression")
     )
     assert all(r["pool_nfe"] > 1 for r in rows)  # dopri5 endpoints
     table = (tmp_path / "table.md").read_text()
     assert "| COT-CFM | regression | 1 |" in table and "| CFM | (the teacher itself) | 1 |" in table
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0 and not [x for x in again.stdout.splitlines() if x.startswith("{")]
+    assert not run_toy(*args)  # a rerun trains nothing again
     (tmp_path / "model_moons_CFM.pt").unlink()
     with pytest.raises(SystemExit, match="no teacher .*model_moons_CFM.pt"):
         toy.load_teacher(tmp_path, "moons", "CFM")
