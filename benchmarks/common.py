@@ -20,7 +20,13 @@ ROOT = Path(__file__).resolve().parents[1]
 # the shared Push-T human demonstrations, next to the repository (see ../shared/data/README.md)
 ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 
-__all__ = ["ROOT", "TINY_NET", "ZARR", "add_zarr_argument", "as_cli_args", "hide_work", "mean_sem", "mean_sem_cell", "repo_path", "save_report", "write_json"]
+# --quick networks of LeRobot's baselines: a tiny ACT, and Diffusion Policy's U-Net as TINY_NET's (less
+# the fields only cot has)
+ACT_QUICK = ["--policy.dim_model=16", "--policy.n_heads=2", "--policy.dim_feedforward=32", "--policy.n_encoder_layers=1",
+             "--policy.n_vae_encoder_layers=1", "--policy.latent_dim=4", "--batch_size=8", "--log_freq=1"]  # fmt: skip
+DP_QUICK = [a for a in as_cli_args(TINY_NET) if not a.startswith(("--policy.time_embed_dim", "--policy.spatial_softmax"))]
+
+__all__ = ["ACT_QUICK", "DP_QUICK", "ROOT", "TINY_NET", "ZARR", "add_zarr_argument", "as_cli_args", "hide_work", "mean_sem", "mean_sem_cell", "repo_path", "save_report", "write_json"]
 
 
 def add_zarr_argument(parser: argparse.ArgumentParser) -> None:

@@ -8,7 +8,11 @@ CPU-sized U-Net) through :mod:`lerobot_cot.data.fast_data`, rolls each checkpoin
 over training seeds of success, steps to goal, stalled steps, wall contacts, routes used, route entropy,
 TV and the first chunk's route pick, beside the route histogram summed over seeds and the demonstrations'
 split; then COT and OT-CFM minus CFM paired by training seed (the same metrics and each demonstrated route's
-share), the figures a comparison of couplings is read from. Finished demonstrations, trainings and
+share), the figures a comparison of couplings is read from. ``--methods act,diffusion`` adds LeRobot's
+ACT (``configs/maze2d_act.json``, evaluated in its one pass) and Diffusion Policy
+(``configs/maze2d_diffusion.json``, DDIM 10 and DDPM 100) on the same demonstrations written with the
+state's ``observation.environment_state`` copy that both need; their paired rows set each of their
+settings beside CFM's first (euler 1). Finished demonstrations, trainings and
 evaluations in ``--work`` are reused, and so are the runs already recorded in ``--out``'s ``maze2d.json``
 with the same settings (a new machine, whose work folder is empty, trains only what the committed table
 lacks); the table keeps those recorded runs beside this call's ``--methods`` × ``--seeds``, so jobs run one
@@ -28,12 +32,25 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from common import ROOT, TINY_NET, as_cli_args, hide_work, mean_sem, mean_sem_cell, write_json
+from common import (
+    ACT_QUICK,
+    DP_QUICK,
+    ROOT,
+    TINY_NET,
+    as_cli_args,
+    hide_work,
+    mean_sem,
+    mean_sem_cell,
+    write_json,
+)
 from pusht_cpu import _run
 
-# method -> lerobot-train arguments; OT-CFM is COT's K = 1 limit, run as minibatch OT
+# method -> lerobot-train arguments; OT-CFM is COT's K = 1 limit, run as minibatch OT; ACT and Diffusion
+# Policy are LeRobot's, from their own configs (BASELINES) with maze_eval's grids for them
 METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.coupling=cot"],
-           "ot": ["--policy.coupling=ot"]}  # fmt: skip
+           "ot": ["--policy.coupling=ot"], "act": [], "diffusion": []}  # fmt: skip
+BASELINES = {"act": "maze2d_act.json", "diffusion": "maze2d_diffusion.json"}
+QUICK = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, "--batch_size=8", "--policy.scheduler_warmup_steps=0"]}
 WON = "successful_route_counts"  # maze_eval's route histogram over the successful rollouts only
 METRICS = [  # (column, maze_eval result key, format)
     ("success", "success_rate", "{:.2f}"),
@@ -97,10 +114,16 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
         seeds = sorted(s for m, s in evals if m == method and s in base)
         if not seeds:
             continue
-        for i, first in enumerate(base[seeds[0]]["results"]):
-            pairs = [(evals[(method, s)]["results"][i], base[s]["results"][i]) for s in seeds]
-            row = {"method": method, "baseline": "independent", "setting": f"{first['solver']} {first['nfe_setting']}",
-                   "seeds": seeds}  # fmt: skip
+        # a flow against CFM at the same setting; ACT / DP (their own settings) each against CFM's first
+        own = evals[(method, seeds[0])]["results"]
+        for i, first in enumerate(own):
+            j = 0 if method in BASELINES else i
+            pairs = [(evals[(method, s)]["results"][i], base[s]["results"][j]) for s in seeds]
+            against = base[seeds[0]]["results"][j]
+            setting = f"{first['solver']} {first['nfe_setting']}"
+            if method in BASELINES:
+                setting += f" − CFM {against['solver']} {against['nfe_setting']}"
+            row = {"method": method, "baseline": "independent", "setting": setting, "seeds": seeds}
             for _, key, _ in METRICS:
                 row[key], row[f"{key}_sem_over_seeds"] = mean_sem(
                     [a[key] - b[key] if a.get(key) is not None and b.get(key) is not None else None for a, b in pairs])
@@ -163,6 +186,8 @@ def main() -> None:
     if unknown := [m for m in methods if m not in METHODS]:
         p.error(f"--methods: unknown {unknown}; choose from {list(METHODS)}")
     seeds = [int(s) for s in a.seeds.split(",") if s]
+    if a.objective != "flow" and (named := [m for m in methods if m in BASELINES]):
+        p.error(f"--objective {a.objective} is a cot objective; {named} train their own")
     extra, eval_extra = [], []
     if a.quick:
         a.episodes, a.rollouts, a.steps = 4, 2, 3
@@ -174,11 +199,20 @@ def main() -> None:
             a.grid = "euler:1,euler:2,euler:4"  # a shortcut model's euler N needs N a power of two
     start = a.start_cell or "default"
     place = f"{a.maze}_{start.replace(',', '_')}"
-    demos = a.work / f"demos_{place}_{a.episodes}"
-    if not (demos / "meta" / "info.json").is_file():
-        cmd = [sys.executable, "-m", "lerobot_cot.envs.maze2d.demos", str(demos), f"--maze={a.maze}",
-               f"--episodes={a.episodes}", "--seed=0", "--plot", *([f"--start-cell={a.start_cell}"] if a.start_cell else [])]  # fmt: skip
-        _run(cmd, a.work / "logs" / f"demos_{place}.log", 2)
+
+    def demo_folder(env_state: bool) -> Path:
+        """The demonstrations (seed 0); with ``env_state`` the same episodes with the state's env-state copy."""
+        folder = a.work / f"demos_{place}_{a.episodes}{'_envstate' if env_state else ''}"
+        if not (folder / "meta" / "info.json").is_file():
+            cmd = [sys.executable, "-m", "lerobot_cot.envs.maze2d.demos", str(folder), f"--maze={a.maze}",
+                   f"--episodes={a.episodes}", "--seed=0", "--plot", *([f"--start-cell={a.start_cell}"] if a.start_cell else []),
+                   *(["--environment-state"] if env_state else [])]  # fmt: skip
+            _run(cmd, a.work / "logs" / f"demos_{folder.name}.log", 2)
+        return folder
+
+    needs = {m in BASELINES for m in methods}
+    folders = {env_state: demo_folder(env_state) for env_state in sorted(needs)}
+    demos = folders[min(needs)]  # the route split the table quotes: the same episodes either way
     env_args = [f"--env.maze={a.maze}", *([f"--env.start_cell=[{a.start_cell}]"] if a.start_cell else [])]
     suffix = "" if a.objective == "flow" else f"_{a.objective}"
     steps = a.steps or json.loads((ROOT / "configs" / "maze2d_cot.json").read_text())["steps"]
@@ -187,20 +221,23 @@ def main() -> None:
         method, seed = job
         out = a.work / "train" / f"{place}_{method}{suffix}_s{seed}_{steps}"
         ckpt = out / "checkpoints" / "last" / "pretrained_model"
+        baseline = method in BASELINES
         if not ckpt.is_dir():
             if out.exists():
                 raise FileExistsError(f"{out} exists without a finished checkpoint; remove it to retrain")
-            _run([sys.executable, "-m", "lerobot_cot.data.fast_data", f"--config_path={ROOT / 'configs' / 'maze2d_cot.json'}",
-                  f"--dataset.repo_id=local/maze2d_{place}", f"--dataset.root={demos}", f"--output_dir={out}",
-                  f"--steps={steps}", f"--save_freq={steps}", f"--seed={seed}", f"--job_name=maze2d_{method}",
-                  *env_args, *METHODS[method], *extra], a.work / "logs" / f"train_{out.name}.log", a.threads)  # fmt: skip
+            config = ROOT / "configs" / BASELINES.get(method, "maze2d_cot.json")
+            own = (QUICK[method] if a.quick else []) if baseline else extra
+            _run([sys.executable, "-m", "lerobot_cot.data.fast_data", f"--config_path={config}",
+                  f"--dataset.repo_id=local/maze2d_{place}{'_envstate' if baseline else ''}", f"--dataset.root={folders[baseline]}",
+                  f"--output_dir={out}", f"--steps={steps}", f"--save_freq={steps}", f"--seed={seed}", f"--job_name=maze2d_{method}",
+                  *env_args, *METHODS[method], *own], a.work / "logs" / f"train_{out.name}.log", a.threads)  # fmt: skip
         return ckpt
 
     def evaluate(job: tuple[str, int], ckpt: Path) -> dict:
         out = a.work / "eval" / f"{ckpt.parents[2].name}_e{a.eval_seed}_{a.rollouts}{'_spread' if a.spread_starts else ''}"
         if not (out / "maze_eval.json").is_file():
             _run([sys.executable, "-m", "lerobot_cot.eval.maze_eval", str(ckpt), f"--out={out}", f"--labels={job[0]}_s{job[1]}",
-                  f"--grid={a.grid}", f"--rollouts={a.rollouts}", f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}",
+                  *([] if job[0] in BASELINES else [f"--grid={a.grid}"]), f"--rollouts={a.rollouts}", f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}",
                   "--env=maze2d", f"--maze={a.maze}", *([f"--start-cell={a.start_cell}"] if a.start_cell else []),
                   f"--demos={demos}", *(["--spread-starts"] if a.spread_starts else []), *eval_extra], a.work / "logs" / f"eval_{out.name}.log", a.threads)  # fmt: skip
         return json.loads((out / "maze_eval.json").read_text())["checkpoints"][0]

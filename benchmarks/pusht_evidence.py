@@ -27,7 +27,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from common import ROOT, TINY_NET, add_zarr_argument, as_cli_args, hide_work, repo_path, write_json
+from common import ACT_QUICK, ROOT, TINY_NET, add_zarr_argument, as_cli_args, hide_work, repo_path, write_json
 from resumable_train import last_step, train
 
 from lerobot_cot.eval.settings import load_results
@@ -39,8 +39,6 @@ OBJECTIVE_GRID = "euler:1,euler:2,euler:4"
 DIFFUSION_GRID = "ddim:10,ddpm:100"
 NOT_FLOWS = ("diffusion", "act")  # LeRobot's own policies: their own settings, no objective
 # --quick for ACT: a tiny transformer (LeRobot's ACT takes none of the U-Net's arguments)
-ACT_QUICK = ["--policy.dim_model=16", "--policy.n_heads=2", "--policy.dim_feedforward=32", "--policy.n_encoder_layers=1",
-             "--policy.n_vae_encoder_layers=1", "--policy.latent_dim=4", "--batch_size=8", "--log_freq=1"]  # fmt: skip
 STEP1 = (
     [f"independent:s{s}" for s in (1000, 2000, 3000)]
     + [f"cot:s{s}" for s in (1000, 2000, 3000)]

@@ -190,6 +190,15 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     assert not (tmp_path / "w2" / "train").exists()
     again = json.loads((tmp_path / "out" / "maze2d.json").read_text())
     assert again["rows"] == report["rows"] and again["runs"] == report["runs"]
+    # LeRobot's ACT joins the table: its own config, demonstrations with the state's env-state copy, its one
+    # pass, paired with CFM's first setting on the seed both have
+    run(*args(seeds="1"), "--methods", "act", timeout=900)
+    report = json.loads((tmp_path / "out" / "maze2d.json").read_text())
+    assert sorted(report["runs"]) == ["act_s1", "independent_s1", "independent_s2"]
+    assert [(r["method"], r["setting"], r["seeds"]) for r in report["rows"]][-1] == ("act", "act 1", 1)
+    assert report["runs"]["act_s1"]["policy_type"] == "act" and (tmp_path / "w" / "demos_medium_default_4_envstate").is_dir()
+    (pair,) = report["minus_independent"]
+    assert (pair["method"], pair["setting"], pair["seeds"]) == ("act", "act 1 − CFM euler 1", [1])
 
 
 def test_maze_seeds_means_over_training_seeds_and_pairs_cot_with_cfm(tmp_path):
@@ -271,6 +280,6 @@ def test_act_size_quick_counts_flops_side_by_side():
     _, out = run("act_size.py", "--quick", timeout=600)
     rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ") and "---" not in line][1:]
     flops = {r[0].lstrip("| "): float(r[2]) for r in rows}
-    assert set(flops) == {"cot U-Net (64, 128, 256)", "ACT 128/512, 4+4 layers", "ACT 128/512, 2+2 layers"}
-    assert flops["ACT 128/512, 2+2 layers"] < flops["ACT 128/512, 4+4 layers"]  # fewer layers, fewer FLOPs
+    assert set(flops) == {"cot U-Net (64, 128, 256)", "ACT 64/256, 2+2 layers", "ACT 64/256, 1+1 layers"}
+    assert flops["ACT 64/256, 1+1 layers"] < flops["ACT 64/256, 2+2 layers"]  # fewer layers, fewer FLOPs
     assert flops["cot U-Net (64, 128, 256)"] > 1

@@ -328,6 +328,31 @@ def test_success_is_within_0_45_m_of_the_goal_and_the_state_is_x_y_vx_vy():
         env.close()
 
 
+def test_environment_state_is_a_copy_of_the_state_under_lerobots_env_key():
+    from lerobot.configs.types import FeatureType
+    from lerobot.envs.factory import make_env_config
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_cot.envs.maze2d.env import Maze2dEnv
+
+    plain, copy = make_env_config("maze2d"), make_env_config("maze2d", environment_state=True)
+    assert "environment_state" not in plain.features and "environment_state" not in plain.features_map
+    assert copy.features["environment_state"].type is FeatureType.ENV and copy.features["environment_state"].shape == (4,)
+    assert copy.features_map["environment_state"] == OBS_ENV_STATE and copy.gym_kwargs["environment_state"] is True
+    env = Maze2dEnv("medium", render_mode=None, environment_state=True)
+    try:
+        obs, _ = env.reset(seed=1)
+        assert set(obs) == set(env.observation_space.spaces) == {"agent_pos", "environment_state"}
+        for _ in range(3):
+            np.testing.assert_array_equal(obs["environment_state"], obs["agent_pos"])
+            obs["environment_state"][0] += 1.0  # a copy: changing it leaves the state alone
+            assert obs["agent_pos"][0] != obs["environment_state"][0]
+            obs, *_ = env.step(np.array([0.5, -0.5]))
+    finally:
+        env.close()
+    assert set(Maze2dEnv("medium", render_mode=None).reset(seed=1)[0]) == {"agent_pos"}
+
+
 @pytest.mark.slow
 def test_plugin_import_registers_maze2d_without_loading_mujoco():
     code = (
@@ -401,6 +426,14 @@ def demos(tmp_path_factory):
     return tmp, env, out
 
 
+@pytest.fixture(scope="module")
+def envstate_demos(demos):
+    """The first 3 of ``demos``' episodes (same seed), written with the state's environment_state copy."""
+    tmp, env, _ = demos
+    run([str(BIN / "lerobot-cot-maze2d-demos"), str(tmp / "demos_env"), "--episodes=3", "--seed=2", "--environment-state"], env)
+    return tmp / "demos_env"
+
+
 @pytest.mark.slow
 def test_demonstrations_store_print_and_plot_each_route(demos):
     from lerobot.datasets import LeRobotDataset
@@ -442,6 +475,25 @@ def test_demonstrations_are_deterministic_by_seed(demos, tmp_path):
     assert other["episodes"] != meta["episodes"]
     with pytest.raises(FileExistsError):
         generate(tmp_path / "again", num_episodes=1)
+
+
+@pytest.mark.slow
+def test_environment_state_demonstrations_are_the_same_episodes_with_the_copy(demos, envstate_demos):
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_cot.eval.plots import episodes_xy
+
+    tmp, _, _ = demos
+    meta = json.loads((envstate_demos / "maze_demos.json").read_text())
+    assert meta["episodes"] == json.loads((tmp / "demos" / "maze_demos.json").read_text())["episodes"][:3]
+    for a, b in zip(episodes_xy(envstate_demos), episodes_xy(tmp / "demos")[:3], strict=True):
+        np.testing.assert_array_equal(a, b)
+    ds = LeRobotDataset("local/maze2d_medium", root=envstate_demos)
+    assert ds.meta.features["observation.environment_state"]["shape"] == (4,)
+    columns = ds.hf_dataset.with_format("numpy", columns=["observation.state", "observation.environment_state"])[:]
+    np.testing.assert_array_equal(columns["observation.environment_state"], columns["observation.state"])
+    plain = LeRobotDataset("local/maze2d_medium", root=tmp / "demos")
+    assert "observation.environment_state" not in plain.meta.features  # the flows' demonstrations are unchanged
 
 
 # ---- maze-eval's route metrics, and end to end ----------------------------------------------------------------
@@ -551,6 +603,29 @@ def test_train_then_lerobot_eval_on_maze2d(demos, trained):
     overall = json.loads((tmp / "eval" / "eval_info.json").read_text())["overall"]
     assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0  # 60 steps cannot reach the goal
     assert list((tmp / "eval").glob("videos/**/*.mp4"))  # the numpy render, as pointmaze's
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_lerobots_diffusion_policy_trains_on_the_copy_and_maze_eval_samples_it_at_its_own_settings(demos, envstate_demos):
+    """LeRobot's Diffusion Policy (tiny, 2 steps) from configs/maze2d_diffusion.json on the
+    environment_state demonstrations; maze-eval gives it DDIM 10 / DDPM 100 and the env its copy (ACT:
+    benchmarks/maze2d.py's quick test)."""
+    tmp, env, _ = demos
+    tiny = [a for a in SMALL_ARGS if a.startswith(("--policy.down_dims", "--policy.kernel_size", "--policy.n_groups"))]
+    run([str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'maze2d_diffusion.json'}",
+         "--dataset.repo_id=local/maze2d_medium", f"--dataset.root={envstate_demos}", f"--output_dir={tmp / 'dp'}",
+         "--steps=2", "--save_freq=2", "--log_freq=1", "--batch_size=8", *tiny], env)  # fmt: skip
+    ckpt = tmp / "dp" / "checkpoints" / "last" / "pretrained_model"
+    run([str(BIN / "lerobot-cot-maze-eval"), str(ckpt), f"--out={tmp / 'base'}", "--labels=dp",
+         "--rollouts=2", "--batch-size=2", "--episode-length=60"], env)  # fmt: skip
+    (dp,) = json.loads((tmp / "base" / "maze_eval.json").read_text())["checkpoints"]
+    assert (dp["policy_type"], dp["coupling"], dp["env"]) == ("diffusion", None, "maze2d")
+    assert [(r["solver"], r["nfe_setting"], r["nfe_per_chunk"]) for r in dp["results"]] == [
+        ("ddim", 10, 10.0), ("ddpm", 100, 100.0)
+    ]  # the network calls counted, not assumed
+    assert all(len(r["route_labels"]) == 2 for r in dp["results"])
+    assert "| dp | diffusion | ddpm 100 |" in (tmp / "base" / "maze_eval.md").read_text()
 
 
 @pytest.mark.slow

@@ -38,6 +38,28 @@ def test_paired_differences_are_taken_seed_by_seed_on_each_demonstrated_route():
     assert "| cot | euler 1 | 2 | +0.10 ± 0.00 |" in table
 
 
+def test_act_and_diffusion_are_paired_with_cfms_first_setting_by_seed():
+    # CFM has euler 1 and euler 5; ACT one setting, DP two: each of theirs against CFM's euler 1
+    def cfm(success1, success5, a1):
+        one, five = _run(success1, 400, a1, 10 - a1), _run(success5, 400, 5, 5)
+        five["results"][0]["nfe_setting"] = 5
+        return {"results": [one["results"][0], five["results"][0]]}
+
+    def dp(s10, s100):
+        r10, r100 = _run(s10, 300, 5, 5)["results"][0], _run(s100, 300, 5, 5)["results"][0]
+        return {"results": [{**r10, "solver": "ddim", "nfe_setting": 10}, {**r100, "solver": "ddpm", "nfe_setting": 100}]}
+
+    act = {"results": [{**_run(0.4, 300, 10, 0)["results"][0], "solver": "act"}]}
+    evals = {("independent", 1): cfm(0.9, 0.1, 8), ("act", 1): act, ("diffusion", 1): dp(0.7, 1.0)}
+    rows, table = maze2d.paired(evals, DEMOS)
+    assert [(r["method"], r["setting"]) for r in rows] == [
+        ("act", "act 1 − CFM euler 1"), ("diffusion", "ddim 10 − CFM euler 1"), ("diffusion", "ddpm 100 − CFM euler 1")
+    ]
+    assert math.isclose(rows[0]["success_rate"], 0.4 - 0.9) and math.isclose(rows[2]["success_rate"], 1.0 - 0.9)
+    assert math.isclose(rows[0]["route_shares"]["via B"][0], 0.0 - 0.2)  # ACT on one route, CFM's euler 1 at 0.2
+    assert "| act | act 1 − CFM euler 1 | 1 | -0.50 |" in table
+
+
 def test_no_paired_block_without_cfm_runs():
     assert maze2d.paired({("cot", 1): _run(1.0, 300, 5, 5)}, DEMOS) == ([], "")
 

@@ -51,6 +51,9 @@ from lerobot_cot.eval.settings import (
 )
 
 DEFAULT_GRID = "euler:1,euler:2,euler:5"
+# LeRobot's baselines, evaluated on the same rollouts: ACT in its one pass, Diffusion Policy at DDIM 10
+# and its training's DDPM 100
+BASELINE_GRIDS = {"act": "act:1", "diffusion": "ddim:10,ddpm:100"}
 # A first chunk "picks a route" when it moves the ball this far off the start row (the corridors are
 # 1 m above and below it; a chunk that averages the routes pushes straight at the wall in between).
 ROUTE_COMMIT_M = 0.25
@@ -117,7 +120,7 @@ def default_label(path: Path) -> str:
 
 def evaluate_checkpoint(
     path: Path,
-    grid: str = DEFAULT_GRID,
+    grid: str | None = None,
     n_rollouts: int = 50,
     seed: int = 0,
     batch_size: int = 50,
@@ -131,24 +134,31 @@ def evaluate_checkpoint(
     """Success rate and TV of one checkpoint per setting of ``grid``; keeps the paths for the plot.
 
     ``env_type="maze2d"`` adds the route metrics (see the module docstring); ``demos`` (a maze2d
-    demonstration folder) adds its route split for comparison."""
+    demonstration folder) adds its route split for comparison. Besides ``cot`` checkpoints it takes
+    LeRobot's ``act`` and ``diffusion`` ones (``grid`` None: :data:`DEFAULT_GRID` or their
+    :data:`BASELINE_GRIDS` entry); a policy that reads ``observation.environment_state`` gets the env
+    option that observes it."""
     from lerobot.envs.factory import make_env, make_env_config
+    from lerobot.utils.constants import OBS_ENV_STATE
     from lerobot.utils.random_utils import set_seed
 
     from lerobot_cot.eval.trajectory_variance import trajectory_variance
 
     path = Path(path)
     cfg = load_config(path, device)
-    if cfg.type != "cot":
+    if cfg.type not in ("cot", *BASELINE_GRIDS):
         raise ValueError(
-            f"{path}: policy type {cfg.type!r}; lerobot-cot-maze-eval evaluates 'cot' checkpoints"
+            f"{path}: policy type {cfg.type!r}; lerobot-cot-maze-eval evaluates 'cot', 'act' and 'diffusion' checkpoints"
         )
-    settings = parse_grid(grid, "cot")
+    settings = parse_grid(grid or BASELINE_GRIDS.get(cfg.type, DEFAULT_GRID), cfg.type)
     if n_rollouts < 1 or batch_size < 1:
         raise ValueError("--rollouts and --batch-size must be >= 1")
     if env_type not in ENV_TYPES:
         raise ValueError(f"--env must be one of {list(ENV_TYPES)}, got {env_type!r}")
-    env_cfg = checked_env_config(cfg, make_env_config(env_type, **(env_overrides or {})), path)
+    env_overrides = dict(env_overrides or {})
+    if env_type == "maze2d" and OBS_ENV_STATE in (cfg.input_features or {}):
+        env_overrides["environment_state"] = True  # the copy of the state that ACT / DP were trained on
+    env_cfg = checked_env_config(cfg, make_env_config(env_type, **env_overrides), path)
     routes = maze2d_routes(env_cfg) if env_type == "maze2d" else None
     reference = demo_reference(demos, env_cfg) if demos is not None and routes is not None else None
     policy, pre, post, env_pre, env_post = load_for_eval(cfg, path, env_cfg, device)
@@ -205,7 +215,8 @@ def evaluate_checkpoint(
     out = {
         "label": label or default_label(path),
         "path": portable_path(path),
-        "coupling": cfg.coupling,
+        "policy_type": cfg.type,
+        "coupling": getattr(cfg, "coupling", None),
         "seed": seed,
         "starts": "spread" if spread_starts else "fixed",
         "env": env_type,
@@ -327,7 +338,7 @@ def write_report(checkpoints: list[dict], out_dir: Path) -> None:
     for ck in checkpoints:
         for r in ck["results"]:
             lines.append(
-                f"| {ck['label']} | {ck['coupling']} | {setting_name(r)} | {r['nfe_per_chunk']:.1f} | "
+                f"| {ck['label']} | {ck['coupling'] or ck.get('policy_type', '-')} | {setting_name(r)} | {r['nfe_per_chunk']:.1f} | "
                 f"{r['n_rollouts']} | {r['success_rate']:.2f} ± {r['success_rate_sem']:.2f} | "
                 f"{r['trajectory_variance']:.3f} | {r['first_chunk_routed']:.2f} | {r['first_chunk_tv']:.3f} | "
                 f"{r['steps_to_goal']:.1f} ± {r['steps_to_goal_sem']:.1f} | "
@@ -412,13 +423,18 @@ DESCRIPTION = "Roll maze checkpoints out N times from one env seed per (solver, 
 
 def run(argv: list[str] | None = None) -> None:
     p = make_parser("lerobot-cot-maze-eval", DESCRIPTION)
-    p.add_argument("checkpoints", nargs="+", type=Path, help="pretrained_model folders of cot checkpoints")
+    p.add_argument(
+        "checkpoints", nargs="+", type=Path, help="pretrained_model folders of cot (or LeRobot's act / diffusion) checkpoints"
+    )
     p.add_argument(
         "--out", type=Path, required=True,
         help="folder for maze_eval.{json,md,png}, maze_first_chunk.png and maze_paths.npz",
     )  # fmt: skip
     p.add_argument("--labels", default=None, help="comma-separated names, one per checkpoint")
-    p.add_argument("--grid", default=DEFAULT_GRID, help=f"solver:nfe settings (default {DEFAULT_GRID!r})")
+    p.add_argument(
+        "--grid", default=None,
+        help=f"solver:nfe settings (default {DEFAULT_GRID!r}; act {BASELINE_GRIDS['act']!r}, diffusion {BASELINE_GRIDS['diffusion']!r})",
+    )  # fmt: skip
     p.add_argument("--rollouts", type=int, default=50, help="rollouts per setting")
     p.add_argument("--seed", type=int, default=0, help="the env seed of every rollout, and the torch seed")
     p.add_argument(

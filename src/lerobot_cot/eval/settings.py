@@ -143,6 +143,7 @@ def sem(x: np.ndarray) -> float:
 
 def load_config(path: Path, device: str = "cpu") -> Any:
     """The policy config of a ``pretrained_model`` folder, pointed at its weights and ``device``."""
+    import lerobot.policies  # noqa: F401  (registers LeRobot's own types: act, diffusion, ...)
     from lerobot.configs.policies import PreTrainedConfig
 
     import lerobot_cot  # noqa: F401  (registers "cot")

@@ -9,8 +9,9 @@ first read, and MuJoCo loads only when an env is built.
 
 from dataclasses import dataclass, field
 
-from lerobot.configs.types import PolicyFeature
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_cot.envs.maze2d.maps import (
     EPISODE_LENGTH,
@@ -48,10 +49,17 @@ class Maze2dEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     # Pixels per maze cell in rendered frames (videos of lerobot-eval).
     cell_pixels: int = 32
+    # Also observe the state as observation.environment_state (a copy): LeRobot's ACT and Diffusion
+    # Policy refuse inputs with neither an image nor an environment state. Their demonstrations need it
+    # too (lerobot-cot-maze2d-demos --environment-state).
+    environment_state: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=point_mass_features)
     features_map: dict[str, str] = field(default_factory=point_mass_features_map)
 
     def __post_init__(self) -> None:
+        if self.environment_state:
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(4,))
+            self.features_map["environment_state"] = OBS_ENV_STATE
         if self.maze not in MAZES:
             raise ValueError(f"env.maze must be one of {sorted(MAZES)}, got {self.maze!r}")
         if self.task != "Maze2d-v0":
@@ -98,4 +106,5 @@ class Maze2dEnvConfig(EnvConfig):
             "start_noise": self.start_noise,
             "cell_pixels": self.cell_pixels,
             "max_episode_steps": self.max_steps,
+            "environment_state": self.environment_state,
         }

@@ -8,7 +8,10 @@ loops (never reaches the goal within 100 cells) or that does not reach the goal 
 is redrawn, and counted. Each episode's route (:mod:`lerobot_cot.envs.maze2d.routes`, from the cells its
 path visits) is printed, stored in ``OUT_DIR/maze_demos.json`` and drawn in ``OUT_DIR/demos.png``.
 The features are ``pointmaze``'s: ``observation.state`` = (x, y, vx, vy), ``action`` = the 2-D force,
-``next.reward`` / ``next.success`` / ``next.done``.
+``next.reward`` / ``next.success`` / ``next.done``; ``--environment-state`` also writes the state as
+``observation.environment_state`` (a copy, as ``--env.environment_state=true`` observes it), for
+LeRobot's ACT and Diffusion Policy, which refuse inputs with neither an image nor an environment state.
+The episodes are the same with or without it.
 
 ``--q-noise-sweep 0,0.01,0.1`` writes nothing: it prints, per std, how ``--episodes`` draws of the expert
 split between the routes, and how many plans looped or were longer than the shortest routes.
@@ -159,9 +162,11 @@ def generate(
     repo_id: str | None = None,
     max_redraws: int = 100,
     plot: bool = False,
+    environment_state: bool = False,
 ) -> tuple[Any, dict]:
     """Write ``num_episodes`` successful demonstrations to ``out_dir``; return (dataset, the summary that
-    ``maze_demos.json`` holds). ``plot`` also draws the paths by route to ``out_dir/demos.png``."""
+    ``maze_demos.json`` holds). ``plot`` also draws the paths by route to ``out_dir/demos.png``;
+    ``environment_state`` adds the state's copy as ``observation.environment_state``."""
     import datasets
     from lerobot.datasets import LeRobotDataset
     from tqdm import tqdm
@@ -181,7 +186,7 @@ def generate(
     ds = LeRobotDataset.create(
         repo_id or f"local/maze2d_{maze}",
         fps=FPS,
-        features=maze_features("env"),
+        features=maze_features("env", environment_state),
         root=out_dir,
         use_videos=False,
     )
@@ -269,6 +274,10 @@ def run(argv: list[str] | None = None) -> None:
     p.add_argument("--action-noise", type=float, default=ExpertParams.action_noise)
     p.add_argument("--plot", action="store_true", help="also draw the paths by route to OUT_DIR/demos.png")
     p.add_argument(
+        "--environment-state", action="store_true",
+        help="also write the state as observation.environment_state (for LeRobot's ACT and Diffusion Policy)",
+    )  # fmt: skip
+    p.add_argument(
         "--q-noise-sweep", default=None, metavar="STD,STD,...",
         help="write nothing; print the route split of --episodes expert draws per q-noise std",
     )  # fmt: skip
@@ -293,7 +302,8 @@ def run(argv: list[str] | None = None) -> None:
         p.error("OUT_DIR is required (unless --q-noise-sweep)")
     params = ExpertParams(q_noise=a.q_noise, action_noise=a.action_noise)
     ds, meta = generate(
-        a.out_dir, a.episodes, a.seed, a.maze, a.start_cell, a.goal_cell, params, a.repo_id, plot=a.plot
+        a.out_dir, a.episodes, a.seed, a.maze, a.start_cell, a.goal_cell, params, a.repo_id, plot=a.plot,
+        environment_state=a.environment_state,
     )
     names = [r["name"] for r in meta["routes"]]
     print("route of each episode: " + " ".join(str(e["route"]) for e in meta["episodes"]))

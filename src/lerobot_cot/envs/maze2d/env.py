@@ -6,6 +6,8 @@ The env is :class:`lerobot_cot.envs.pointmaze.env.MarkedMazeEnv` (the point-mass
 videos) on a map of :data:`lerobot_cot.envs.maze2d.maps.MAZES` with the chosen start and goal marked.
 PointMaze's physics are D4RL's: 10 ms steps, gear 100, damping 1, actions in [-1, 1], velocity clipped
 at +-5. The start gets PointMaze's default position noise, uniform +-0.25 of a cell per axis.
+``environment_state=True`` also observes the state as ``environment_state`` (a copy), which LeRobot's
+ACT and Diffusion Policy need (they refuse inputs with neither an image nor an environment state).
 """
 
 from __future__ import annotations
@@ -39,13 +41,14 @@ class Maze2dEnv(MarkedMazeEnv):
         render_mode: str | None = "rgb_array",
         start_noise: float = START_NOISE,
         cell_pixels: int = 32,
+        environment_state: bool = False,
     ) -> None:
         if maze not in MAZES:
             raise ValueError(f"maze must be one of {sorted(MAZES)}, got {maze!r}")
         start = tuple(start_cell) if start_cell is not None else STARTS[maze][0]
         goal = tuple(goal_cell) if goal_cell is not None else GOALS[maze]
         self.maze = maze
-        super().__init__(marked_map(maze, start, goal), render_mode, start_noise, cell_pixels)
+        super().__init__(marked_map(maze, start, goal), render_mode, start_noise, cell_pixels, environment_state)
 
 
 register_gym_id()

@@ -45,12 +45,15 @@ class ExpertParams:
 
 def add_episode(ds: Any, ep: dict) -> int:
     """Write one expert episode's frames (state, action, reward, success, done) to ``ds`` and save it;
-    returns its length. The maze2d demonstrations use it too."""
+    returns its length. The maze2d demonstrations use it too. A dataset with an
+    ``observation.environment_state`` feature gets the state there as well (see :func:`maze_features`)."""
     n = len(ep["actions"])
+    copy = "observation.environment_state" in ds.features
     for t in range(n):
         ds.add_frame(
             {
                 "observation.state": ep["states"][t],
+                **({"observation.environment_state": ep["states"][t]} if copy else {}),
                 "action": ep["actions"][t],
                 "next.reward": ep["rewards"][t : t + 1],
                 "next.success": ep["successes"][t : t + 1],
@@ -108,13 +111,16 @@ FEATURE_NAMES = {
 }
 
 
-def maze_features(names: str = "env") -> dict[str, dict]:
-    """Dataset features of the maze demonstrations, under the env's or the sim robot's names."""
+def maze_features(names: str = "env", environment_state: bool = False) -> dict[str, dict]:
+    """Dataset features of the maze demonstrations, under the env's or the sim robot's names;
+    ``environment_state`` adds the state's copy that the env observes with that option."""
     if names not in FEATURE_NAMES:
         raise ValueError(f"feature names must be one of {sorted(FEATURE_NAMES)}, got {names!r}")
     state_names, action_names = FEATURE_NAMES[names]
+    state = {"dtype": "float32", "shape": (4,), "names": state_names}
     return {
-        "observation.state": {"dtype": "float32", "shape": (4,), "names": state_names},
+        "observation.state": state,
+        **({"observation.environment_state": dict(state)} if environment_state else {}),
         "action": {"dtype": "float32", "shape": (2,), "names": action_names},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},

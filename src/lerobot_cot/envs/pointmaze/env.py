@@ -111,6 +111,7 @@ class MarkedMazeEnv(TaskText, gym.Env):
         render_mode: str | None = "rgb_array",
         start_noise: float = 0.0,
         cell_pixels: int = 32,
+        environment_state: bool = False,
     ) -> None:
         PointMazeEnv = require(  # noqa: N806
             "gymnasium_robotics.envs.maze.point_maze", "maze", "the point-mass maze"
@@ -132,8 +133,12 @@ class MarkedMazeEnv(TaskText, gym.Env):
         self._maze.position_noise_range = 0.0
         self.start_noise = start_noise
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        state = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float64)
+        # environment_state: the same (x, y, vx, vy) under LeRobot's env-state key as well, for policies
+        # (LeRobot's ACT and Diffusion Policy) that refuse inputs with neither an image nor an env state
+        self.environment_state = environment_state
         self.observation_space = gym.spaces.Dict(
-            {"agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float64)}
+            {"agent_pos": state, **({"environment_state": state} if environment_state else {})}
         )
         self._pos = np.zeros(2)
 
@@ -158,7 +163,8 @@ class MarkedMazeEnv(TaskText, gym.Env):
     # --- gym API ----------------------------------------------------------------------------------
     def _obs(self, point_obs: np.ndarray) -> dict[str, np.ndarray]:
         self._pos = point_obs[:2].copy()
-        return {"agent_pos": point_obs[:4].astype(np.float64)}
+        state = point_obs[:4].astype(np.float64)
+        return {"agent_pos": state, "environment_state": state.copy()} if self.environment_state else {"agent_pos": state}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
