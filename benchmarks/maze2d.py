@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -52,6 +53,7 @@ METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.c
 BASELINES = {"act": "maze2d_act.json", "diffusion": "maze2d_diffusion.json"}
 QUICK = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, "--batch_size=8", "--policy.scheduler_warmup_steps=0"]}
 WON = "successful_route_counts"  # maze_eval's route histogram over the successful rollouts only
+UNSWUNG = "route_counts_without_overshoots"  # its histogram when a cell the path turns back from is no visit
 METRICS = [  # (column, maze_eval result key, format)
     ("success", "success_rate", "{:.2f}"),
     ("steps to goal", "steps_to_goal", "{:.0f}"),
@@ -83,20 +85,23 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
             if all(WON in r for r in per_seed):  # evaluations from before the column lack it
                 row["successful_route_shares"] = {route: mean_sem([_share(r, route, WON) for r in per_seed])
                                                   for route in hist}  # fmt: skip
+            if all(UNSWUNG in r for r in per_seed):  # likewise
+                row["mixed_without_overshoots"] = mean_sem([_share(r, "mixed", UNSWUNG) for r in per_seed])
             for _, key, _ in METRICS:
                 row[key], row[f"{key}_sem_over_seeds"] = mean_sem([r.get(key) for r in per_seed])
             rows.append(row)
     head = ("| method | setting | seeds | " + " | ".join(c for c, _, _ in METRICS)
-            + " | route shares (± s.e. over seeds) | shares of successful rollouts | routes (all seeds) |")
+            + " | route shares (± s.e. over seeds) | shares of successful rollouts | mixed, overshoots ignored | routes (all seeds) |")
     used = len(_demonstrated_routes(demos))
     lines = [f"demonstrations: {_hist(demos['route_counts'])} ({used} routes, "
-             f"{demos['route_entropy_bits']:.2f} bits)", "", head, "|" + " --- |" * (len(METRICS) + 6)]  # fmt: skip
+             f"{demos['route_entropy_bits']:.2f} bits)", "", head, "|" + " --- |" * (len(METRICS) + 7)]  # fmt: skip
     for r in rows:
         cells = [mean_sem_cell(r[key], r[f"{key}_sem_over_seeds"], fmt) for _, key, fmt in METRICS]
         split, won = (", ".join(f"{k} {mean_sem_cell(m, e, '{:.2f}')}" for k, (m, e) in r.get(key, {}).items()
                                 if r["route_histogram"][k]) or "-" for key in ("route_shares", "successful_route_shares"))  # fmt: skip
+        unswung = mean_sem_cell(*r["mixed_without_overshoots"], "{:.2f}") if "mixed_without_overshoots" in r else "-"
         lines.append(f"| {r['method']} | {r['setting']} | {r['seeds']} | " + " | ".join(cells)
-                     + f" | {split} | {won} | {_hist(r['route_histogram'])} |")  # fmt: skip
+                     + f" | {split} | {won} | {unswung} | {_hist(r['route_histogram'])} |")  # fmt: skip
     return rows, "\n".join(lines) + "\n"
 
 
@@ -156,7 +161,26 @@ def recorded_runs(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
     report = json.loads(path.read_text())
     if any(report.get(k) != v for k, v in settings.items()) or report.get("starts") != settings.get("starts"):
         return {}  # another maze, budget or evaluation: nothing in it is this table's
-    return {(key.rsplit("_s", 1)[0], int(key.rsplit("_s", 1)[1])): e for key, e in report["runs"].items()}
+    runs = {(key.rsplit("_s", 1)[0], int(key.rsplit("_s", 1)[1])): e for key, e in report["runs"].items()}
+    for e in runs.values():
+        for r in e["results"]:
+            recount(r)
+    return runs
+
+
+RECOUNT = "steps_to_goal_recount"
+
+
+def recount(result: dict) -> None:
+    """Steps to the goal as the actions, for an evaluation recorded before maze-eval counted them (it
+    counted the recorded states minus one: one short for every successful rollout, so the mean is exactly
+    1 low and its s.e. the same). Those evaluations lack the successful-rollouts histogram, which came with
+    the fix; the correction is marked in the result, so a table written again is not corrected twice."""
+    if WON in result or RECOUNT in result:
+        return
+    if result.get("steps_to_goal") is not None and math.isfinite(result["steps_to_goal"]):
+        result["steps_to_goal"] += 1
+    result[RECOUNT] = "+1: recorded when the evaluation counted one step short"
 
 
 def _hist(counts: dict[str, int]) -> str:

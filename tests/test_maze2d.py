@@ -189,6 +189,30 @@ def test_the_classifier_reads_hand_made_paths_by_the_cells_they_visit():
     assert list(counts.values()) == [2, 1, 0, 1, 2] and list(counts)[-2:] == ["mixed", "none"]
 
 
+def test_an_overshoot_into_the_other_routes_cell_and_back_is_mixed_unless_overshoots_are_ignored():
+    from lerobot_cot.envs.maze2d.routes import without_overshoots
+
+    maze, start = "large", (1, 1)
+    routes = shortest_routes(MAZES[maze], start, GOALS[maze])
+    m = routes.maze_map
+    a, b = routes.members[0][0], routes.members[1][0]  # via (1, 2) and via (2, 1); they join at (3, 4)
+    j = b.index((3, 4))
+    assert (2, 4) in routes.signatures[0] and a[a.index((3, 4)) - 1] == (2, 4)
+    # on route b to the junction, a swing north into route a's (2, 4) and back, then on
+    swing = [*b[: j + 1], (2, 4), *b[j:]]
+    assert routes.classify(_xy_of(m, swing)) == MIXED
+    assert routes.classify(_xy_of(m, swing), ignore_overshoots=True) == 1
+    # two cells into route a and back is more than an overshoot: mixed either way
+    detour = [*b[:2], *b[:1], *a[1:3], *a[1::-1], *b[1:]]
+    assert routes.classify(_xy_of(m, detour), ignore_overshoots=True) == MIXED
+    # a path that ends inside the other route's cell keeps it (no return seen)
+    assert routes.classify(_xy_of(m, [*b[: j + 1], (2, 4)]), ignore_overshoots=True) == MIXED
+    for k, group in enumerate(routes.members):  # a clean path is its route either way
+        assert routes.classify(_xy_of(m, group[0], jitter=0.15, seed=k), ignore_overshoots=True) == k
+    assert without_overshoots([(0, 0), (0, 1), (0, 0), (1, 0)]) == [(0, 0), (0, 0), (1, 0)]
+    assert without_overshoots([(0, 0), (0, 1)]) == [(0, 0), (0, 1)]
+
+
 def test_route_entropy_in_bits():
     assert route_entropy([0, 1, 0, 1], 2) == pytest.approx(1.0)
     assert route_entropy([0, 1, 2], 3) == pytest.approx(math.log2(3))

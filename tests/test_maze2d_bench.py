@@ -71,6 +71,28 @@ def test_route_shares_of_successful_rollouts_beside_those_of_all():
     rows, table = maze2d.summarise({("cot", 1): one}, DEMOS)
     assert math.isclose(rows[0]["route_shares"]["via A"][0], 0.6)  # over all 10 rollouts
     assert math.isclose(rows[0]["successful_route_shares"]["via A"][0], 2 / 6)  # over the 6 that succeeded
-    assert "| via A 0.60, via B 0.40 | via A 0.33, via B 0.67 |" in table
+    assert "| via A 0.60, via B 0.40 | via A 0.33, via B 0.67 | - |" in table  # no overshoot histogram: "-"
+    one["results"][0][maze2d.UNSWUNG] = {"via A": 7, "via B": 3, "mixed": 0}
+    mixed = _run(0.6, 300, 5, 3)  # 2 of 10 mixed, one of which only overshot
+    mixed["results"][0][maze2d.UNSWUNG] = {"via A": 6, "via B": 3, "mixed": 1}
+    rows, table = maze2d.summarise({("cot", 1): one, ("cot", 2): mixed}, DEMOS)
+    assert all(math.isclose(x, y) for x, y in zip(rows[0]["mixed_without_overshoots"], (0.05, 0.05), strict=True))
+    assert "| 0.05 ± 0.05 |" in table
     rows, table = maze2d.summarise({("cot", 1): one, ("cot", 2): _run(0.6, 300, 6, 4)}, DEMOS)
     assert "successful_route_shares" not in rows[0] and "| via A 0.60 ± 0.00, via B 0.40 ± 0.00 | - |" in table
+
+
+def test_recorded_runs_from_before_the_step_fix_count_one_more_step_once(tmp_path):
+    import json
+
+    old, new = _run(1.0, 399, 6, 4), _run(1.0, 401, 6, 4)
+    new["results"][0][maze2d.WON] = {"via A": 6, "via B": 4, "mixed": 0}  # evaluated after the fix
+    settings = {"maze": "medium", "steps": 4000}
+    path = tmp_path / "maze2d.json"
+    path.write_text(json.dumps({**settings, "runs": {"independent_s1": old, "cot_s1": new}}))
+    runs = maze2d.recorded_runs(path, settings)
+    assert runs[("independent", 1)]["results"][0]["steps_to_goal"] == 400  # 399 counted one short
+    assert runs[("cot", 1)]["results"][0]["steps_to_goal"] == 401  # counted right: unchanged
+    # written again (as the benchmark does) and read back: not corrected a second time
+    path.write_text(json.dumps({**settings, "runs": {f"{m}_s{s}": e for (m, s), e in runs.items()}}))
+    assert maze2d.recorded_runs(path, settings)[("independent", 1)]["results"][0]["steps_to_goal"] == 400

@@ -263,10 +263,13 @@ def route_metrics(
     """Route histogram, routes used and entropy of the rollouts and of their first chunks, wall contacts.
 
     With ``success``, the histogram and entropy of the successful rollouts too (``successful_*``): the
-    demonstrations' split counts successful episodes only, so that is the figure to set beside it."""
+    demonstrations' split counts successful episodes only, so that is the figure to set beside it.
+    ``route_counts_without_overshoots``: the histogram when a visit the path turns back from does not
+    count (``RouteSet.classify(..., ignore_overshoots=True)``), how much of "mixed" is an overshoot."""
     from lerobot_cot.envs.maze2d.routes import route_counts, route_entropy, wall_contacts
 
     labels = [routes.classify(p) for p in paths]
+    unswung = [routes.classify(p, ignore_overshoots=True) for p in paths]
     won = {}
     if success is not None:
         kept = [x for x, ok in zip(labels, success, strict=True) if ok]
@@ -285,6 +288,7 @@ def route_metrics(
         "wall_contacts": float(contacts[:, 0].mean()),
         "wall_contacts_sem": sem(contacts[:, 0]),
         "wall_contact_steps": float(contacts[:, 1].mean()),
+        "route_counts_without_overshoots": route_counts(routes, unswung),
         **won,
     }
 

@@ -7,7 +7,9 @@ no other route uses. :meth:`RouteSet.classify` reads a continuous (x, y) path: t
 *deeply* (within :data:`DEEP` of the centre on both axes, so start noise or a ball grazing a cell border
 does not count), then the route whose signature it visits, or :data:`MIXED` (several: it turned back and
 took another) or :data:`NONE` (none: it never left the shared cells). Demonstrations and rollouts use
-the same classifier.
+the same classifier. ``classify(xy, ignore_overshoots=True)`` drops an *overshoot* first: a visit to a
+cell that the path leaves back to the cell it came from (a ball swinging past a junction into the other
+route's first cell and back), so a route counts only where its cells are crossed.
 
 Also here, from the path alone: wall contacts (the ball, radius :data:`BALL_RADIUS`, touching a wall
 cell's box) and the route histogram's entropy.
@@ -50,6 +52,12 @@ def deep_cells(maze_map: list[list[int | str]], xy: np.ndarray, inner: float = D
         if not out or out[-1] != (r, c):
             out.append((int(r), int(c)))
     return out
+
+
+def without_overshoots(cells: Sequence[Cell]) -> list[Cell]:
+    """``cells`` (a :func:`deep_cells` sequence) less each visit that returns to the cell it came from;
+    the first and the last cell always stay (a path may end inside a route)."""
+    return [c for i, c in enumerate(cells) if i == 0 or i == len(cells) - 1 or cells[i - 1] != cells[i + 1]]
 
 
 def _all_shortest_paths(maze_map: list[list[int | str]], start: Cell, goal: Cell) -> list[tuple[Cell, ...]]:
@@ -131,9 +139,11 @@ class RouteSet:
         hits = [k for k, sig in enumerate(self.signatures) if sig & visited]
         return hits[0] if len(hits) == 1 else (NONE if not hits else MIXED)
 
-    def classify(self, xy: np.ndarray) -> int:
-        """The route an (x, y) path took, from the cells it visits deeply."""
-        return self.classify_cells(deep_cells(self.maze_map, xy))
+    def classify(self, xy: np.ndarray, ignore_overshoots: bool = False) -> int:
+        """The route an (x, y) path took, from the cells it visits deeply (``ignore_overshoots``: less
+        the visits it turns back from, :func:`without_overshoots`)."""
+        cells = deep_cells(self.maze_map, xy)
+        return self.classify_cells(without_overshoots(cells) if ignore_overshoots else cells)
 
     def label(self, route: int) -> str:
         """Name of a :meth:`classify` result: ``"via (r, c)"``, ``"mixed"`` or ``"none"``."""
