@@ -7,7 +7,8 @@ The config is ``configs/<--config>_<--method>.json`` (default ``pusht_keypoints`
 task, with ``--dataset-root``). Everything after ``--`` goes to ``lerobot-train`` unchanged. A run whose ``checkpoints/last`` holds step
 ``--steps`` is finished and skipped; one with an earlier ``last`` checkpoint continues from it with
 ``--resume=true`` (LeRobot restores weights, optimiser, scheduler and RNG); a folder without any
-checkpoint is started again from scratch. One torch thread per run, so two runs share two cores.
+checkpoint is started again from scratch. A run without a learning-rate schedule (ACT's preset) may be
+taken past the steps it was started for (a budget search); a scheduled one may not. One torch thread per run, so two runs share two cores.
 """
 
 from __future__ import annotations
@@ -53,11 +54,14 @@ def train(work: Path, name: str, method: str, steps: int, save_freq: int, extra:
             f"--steps={steps}", f"--save_freq={save_freq}", "--log_freq=100",
         ] + extra
     else:
-        planned = json.loads((ckpt / "train_config.json").read_text())["steps"]
-        if planned != steps:
+        saved = json.loads((ckpt / "train_config.json").read_text())
+        planned = saved["steps"]
+        # A run without a learning-rate schedule (ACT's preset) is the same run however far it goes, so it may
+        # be taken further; a scheduled run's later steps depend on its planned length.
+        if planned != steps and (planned > steps or saved.get("scheduler") is not None):
             raise SystemExit(f"{out} was started for {planned} steps, not {steps}: use another --name or --work")
         cmd = [sys.executable, "-m", "lerobot_cot.data.fast_data",
-               f"--config_path={ckpt / 'train_config.json'}", "--resume=true"]
+               f"--config_path={ckpt / 'train_config.json'}", "--resume=true", f"--steps={steps}"]
     with open(log, "a") as f:
         f.write(f"\n# {' '.join(cmd)}\n")
         f.flush()
