@@ -25,6 +25,9 @@ route pick (its histogram; "picks a route" = the chunk reached one route's own c
 contacts per rollout. Its plots colour each path by its route (failed ones dashed).
 
     lerobot-cot-maze-eval CKPT --env maze2d --maze large --start-cell 1,8 --demos DEMO_DIR --out DIR
+
+LeRobot's ACT and Diffusion Policy checkpoints are rolled out the same way at their own settings
+(:data:`BASELINE_GRIDS`: ACT's one pass, DDIM 10 and DDPM 100), so their rows sit beside the flows'.
 """
 
 from __future__ import annotations
