@@ -27,7 +27,17 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from common import ACT_QUICK, ROOT, TINY_NET, add_zarr_argument, as_cli_args, hide_work, repo_path, write_json
+from common import (
+    ACT_QUICK,
+    DP_QUICK,
+    ROOT,
+    TINY_NET,
+    add_zarr_argument,
+    as_cli_args,
+    hide_work,
+    repo_path,
+    write_json,
+)
 from resumable_train import last_step, train
 
 from lerobot_cot.eval.settings import load_results
@@ -373,6 +383,8 @@ def main() -> None:
     if a.quick:
         a.steps, a.save_freq, a.episodes = 3, 3, 2
         quick = [*as_cli_args(TINY_NET), "--batch_size=8", "--policy.scheduler_warmup_steps=0", "--log_freq=1"]
+    # the --quick networks of LeRobot's baselines (common.py), the flows' TINY_NET otherwise
+    quick_of = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, *quick[len(as_cli_args(TINY_NET)):]]} if quick else {}
     extras = {}
     for e in a.extra:
         variant, _, args = e.partition("=")
@@ -401,9 +413,7 @@ def main() -> None:
 
     def run(job: tuple[str, str, str, int]) -> dict:
         name, method, variant, seed = job
-        extra = [f"--seed={seed}", *(ACT_QUICK if method == "act" and quick else quick), *variant_args(method, variant, seed)]
-        if method == "diffusion" and quick:
-            extra = [e for e in extra if not e.startswith(("--policy.time_embed_dim", "--policy.spatial_softmax"))]
+        extra = [f"--seed={seed}", *quick_of.get(method, quick), *variant_args(method, variant, seed)]
         if variant and f"{method}:{variant}" not in extras:
             raise ValueError(f"job {name}: no --extra {method}:{variant}=...")
         ckpt = train(a.work, name, method, a.steps, a.save_freq, extra, a.threads, root)
