@@ -103,7 +103,7 @@ def label(r: dict) -> str:
     return (
         base
         + (f" {objective}" if objective != "flow" else "")
-        + (f" ({r['variant']})" if r["variant"] else "")
+        + (f" ({r['variant']})" if r["variant"] not in ("", objective) else "")  # "shortcut" names the objective
     )
 
 
