@@ -190,15 +190,24 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     assert not (tmp_path / "w2" / "train").exists()
     again = json.loads((tmp_path / "out" / "maze2d.json").read_text())
     assert again["rows"] == report["rows"] and again["runs"] == report["runs"]
-    # LeRobot's ACT joins the table: its own config, demonstrations with the state's env-state copy, its one
-    # pass, paired with CFM's first setting on the seed both have
-    run(*args(seeds="1"), "--methods", "act", timeout=900)
+    # LeRobot's ACT and Diffusion Policy join the table: their own configs, demonstrations with the state's
+    # env-state copy, their own settings (the network calls counted, not assumed), each paired with CFM's
+    # first setting on the seed both have
+    run(*args(seeds="1"), "--methods", "act,diffusion", timeout=900)
     report = json.loads((tmp_path / "out" / "maze2d.json").read_text())
-    assert sorted(report["runs"]) == ["act_s1", "independent_s1", "independent_s2"]
-    assert [(r["method"], r["setting"], r["seeds"]) for r in report["rows"]][-1] == ("act", "act 1", 1)
-    assert report["runs"]["act_s1"]["policy_type"] == "act" and (tmp_path / "w" / "demos_medium_default_4_envstate").is_dir()
-    (pair,) = report["minus_independent"]
-    assert (pair["method"], pair["setting"], pair["seeds"]) == ("act", "act 1 − CFM euler 1", [1])
+    assert sorted(report["runs"]) == ["act_s1", "diffusion_s1", "independent_s1", "independent_s2"]
+    assert [(r["method"], r["setting"], r["seeds"]) for r in report["rows"]][-3:] == [
+        ("act", "act 1", 1), ("diffusion", "ddim 10", 1), ("diffusion", "ddpm 100", 1)
+    ]
+    assert (tmp_path / "w" / "demos_medium_default_4_envstate").is_dir()
+    for name, kind, calls in (("act_s1", "act", [1.0]), ("diffusion_s1", "diffusion", [10.0, 100.0])):
+        run_ = report["runs"][name]
+        assert run_["policy_type"] == kind and [r["nfe_per_chunk"] for r in run_["results"]] == calls
+        assert all(len(r["route_labels"]) == 2 for r in run_["results"])
+    assert [(p["method"], p["setting"], p["seeds"]) for p in report["minus_independent"]] == [
+        ("act", "act 1 − CFM euler 1", [1]), ("diffusion", "ddim 10 − CFM euler 1", [1]),
+        ("diffusion", "ddpm 100 − CFM euler 1", [1]),
+    ]
 
 
 def test_maze_seeds_means_over_training_seeds_and_pairs_cot_with_cfm(tmp_path):

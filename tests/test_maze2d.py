@@ -631,29 +631,6 @@ def test_train_then_lerobot_eval_on_maze2d(demos, trained):
 
 @pytest.mark.slow
 @pytest.mark.e2e
-def test_lerobots_diffusion_policy_trains_on_the_copy_and_maze_eval_samples_it_at_its_own_settings(demos, envstate_demos):
-    """LeRobot's Diffusion Policy (tiny, 2 steps) from configs/maze2d_diffusion.json on the
-    environment_state demonstrations; maze-eval gives it DDIM 10 / DDPM 100 and the env its copy (ACT:
-    benchmarks/maze2d.py's quick test)."""
-    tmp, env, _ = demos
-    tiny = [a for a in SMALL_ARGS if a.startswith(("--policy.down_dims", "--policy.kernel_size", "--policy.n_groups"))]
-    run([str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'maze2d_diffusion.json'}",
-         "--dataset.repo_id=local/maze2d_medium", f"--dataset.root={envstate_demos}", f"--output_dir={tmp / 'dp'}",
-         "--steps=2", "--save_freq=2", "--log_freq=1", "--batch_size=8", *tiny], env)  # fmt: skip
-    ckpt = tmp / "dp" / "checkpoints" / "last" / "pretrained_model"
-    run([str(BIN / "lerobot-cot-maze-eval"), str(ckpt), f"--out={tmp / 'base'}", "--labels=dp",
-         "--rollouts=2", "--batch-size=2", "--episode-length=60"], env)  # fmt: skip
-    (dp,) = json.loads((tmp / "base" / "maze_eval.json").read_text())["checkpoints"]
-    assert (dp["policy_type"], dp["coupling"], dp["env"]) == ("diffusion", None, "maze2d")
-    assert [(r["solver"], r["nfe_setting"], r["nfe_per_chunk"]) for r in dp["results"]] == [
-        ("ddim", 10, 10.0), ("ddpm", 100, 100.0)
-    ]  # the network calls counted, not assumed
-    assert all(len(r["route_labels"]) == 2 for r in dp["results"])
-    assert "| dp | diffusion | ddpm 100 |" in (tmp / "base" / "maze_eval.md").read_text()
-
-
-@pytest.mark.slow
-@pytest.mark.e2e
 def test_maze_eval_on_maze2d_reports_routes_with_the_demos_classifier(demos, trained):
     tmp, env, _ = demos
     run(
