@@ -49,7 +49,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--before-src", type=Path, default=None, help="another tree's src/ to time as 'before'")
-    p.add_argument("--quick", action="store_true", help="2 repeats")
+    p.add_argument("--quick", action="store_true", help="1 repeat (a test)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
     variants = {"lerobot (baseline)": ("pass", None), "lerobot + plugin": (PLUGIN, None)}
@@ -58,7 +58,7 @@ def main() -> None:
     times: dict[str, list[float]] = {k: [] for k in variants}
     alone: dict[str, list[float]] = {k: [] for k in variants}
     loaded: dict[str, str] = {}
-    for i in range(2 if a.quick else a.repeats):
+    for i in range(1 if a.quick else a.repeats):
         order = list(variants) if i % 2 == 0 else list(reversed(variants))
         for name in order:
             t, part, heavy = once(*variants[name])
