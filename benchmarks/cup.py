@@ -13,8 +13,9 @@ objectives (shortcut, meanflow) at euler 1 / 2 / 4. Trainings and sweeps resume 
     python benchmarks/cup.py --work <work> --steps <budget> --jobs independent:s1000,cot:s1000,... --out benchmarks/results/cup
 
 ``--budget`` trains each job for ``--budget-steps`` (cosine schedule over them), keeps a checkpoint every
-``--save-freq`` steps and evaluates each at midpoint 2 (``budget.{json,md}``); the budget is the first
-checkpoint after which CFM gains less than 0.02. Job names as in ``pusht_evidence.py``:
+``--save-freq`` steps and evaluates each at midpoint 2 (Diffusion Policy at DDIM 20; the shortcut and
+MeanFlow objectives at euler 1, their target), writing ``budget.{json,md}``; the budget is the last
+checkpoint before the run gains less than 0.02. Job names as in ``pusht_evidence.py``:
 ``<method>[:<variant>]:s<seed>``, ``--extra VARIANT=ARGS`` for a variant's lerobot-train arguments.
 """
 
@@ -82,6 +83,15 @@ def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, noise_s
 
 def success(result: dict, solver: str, nfe: int | None) -> dict | None:
     return next((x for x in result["results"] if x["solver"] == solver and x["nfe_setting"] == nfe), None)
+
+
+def budget_grid(method: str, extra: list[str]) -> str:
+    """The one setting a budget run's checkpoints are evaluated at: midpoint 2 for the flow objective,
+    DDIM 20 for Diffusion Policy, euler 1 (their target, as on Push-T) for the shortcut and MeanFlow
+    objectives."""
+    if method == "diffusion":
+        return "ddim:20"
+    return BUDGET_SETTING if objective_of(extra) == "flow" else "euler:1"
 
 
 def budget_table(curves: dict[str, list[dict]]) -> str:
@@ -212,10 +222,11 @@ def main() -> None:
             demos,
             CONFIG,
         )
+        grid = budget_grid(method, args_of(method, variant, seed))
         rows = []
         for ck in sorted((work / "train" / name / "checkpoints").glob("[0-9]*")):
             r = sweep(work, f"{name}_{ck.name}", method, ck / "pretrained_model", a.episodes, a.noise_seeds,
-                      a.threads, grid="ddim:20" if method == "diffusion" else BUDGET_SETTING, quick=a.quick)  # fmt: skip
+                      a.threads, grid=grid, quick=a.quick)  # fmt: skip
             rows.append({"step": int(ck.name), **r["results"][0]})
         return rows
 

@@ -225,3 +225,16 @@ def test_cup_benchmark_quick_table_and_paired_difference(tiny_demos, tmp_path):
         cot, cfm = ({(x["solver"], x["nfe_setting"]): x["success_rate"] for x in runs[n]["sweep"]["results"]}
                     for n in ("cot_s1", "independent_s1"))  # fmt: skip
         assert line.split(" | ")[3] == f"{cot[(solver, int(nfe))] - cfm[(solver, int(nfe))]:+.3f}"
+
+
+def test_each_budget_run_is_evaluated_at_its_own_objectives_setting():
+    """The flow at midpoint 2, Diffusion Policy at DDIM 20, the one-step objectives at euler 1: a shortcut
+    run judged at midpoint 2 (not one of its settings) would pick its budget from the wrong curve."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import cup
+
+    assert cup.budget_grid("independent", ["--seed=1000"]) == "midpoint:2"
+    assert cup.budget_grid("cot", ["--policy.objective=flow"]) == "midpoint:2"
+    assert cup.budget_grid("diffusion", ["--seed=1000"]) == "ddim:20"
+    for objective in ("shortcut", "meanflow"):
+        assert cup.budget_grid("independent", ["--seed=1", f"--policy.objective={objective}"]) == "euler:1"
