@@ -168,7 +168,7 @@ def main() -> None:
     )
     p.add_argument("--steps", type=int, default=None, help="training steps of each --jobs run (the budget)")
     p.add_argument("--jobs", default="")
-    p.add_argument("--budget", default="", help="jobs whose checkpoints are each evaluated at midpoint 2")
+    p.add_argument("--budget", default="", help="jobs whose checkpoints are each evaluated at one setting (budget_grid)")
     p.add_argument("--budget-steps", type=int, default=12_000)
     p.add_argument("--extra", action="append", default=[], help="VARIANT=lerobot-train args (repeatable)")
     p.add_argument("--episodes", type=int, default=150, help="env seeds per setting (each run twice)")
