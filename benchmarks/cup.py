@@ -210,19 +210,9 @@ def main() -> None:
 
     def run_budget(job: tuple[str, str, str, int]) -> list[dict]:
         name, method, variant, seed = job
-        work = a.work / "budget"
-        train(
-            work,
-            name,
-            method,
-            a.budget_steps,
-            a.save_freq,
-            args_of(method, variant, seed),
-            a.threads,
-            demos,
-            CONFIG,
-        )
-        grid = budget_grid(method, args_of(method, variant, seed))
+        work, extra = a.work / "budget", args_of(method, variant, seed)
+        train(work, name, method, a.budget_steps, a.save_freq, extra, a.threads, demos, CONFIG)
+        grid = budget_grid(method, extra)
         rows = []
         for ck in sorted((work / "train" / name / "checkpoints").glob("[0-9]*")):
             r = sweep(work, f"{name}_{ck.name}", method, ck / "pretrained_model", a.episodes, a.noise_seeds,

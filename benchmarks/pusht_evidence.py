@@ -48,7 +48,6 @@ FLOW_GRID = "euler:1,euler:2,midpoint:2,euler:4,dopri5"
 OBJECTIVE_GRID = "euler:1,euler:2,euler:4"
 DIFFUSION_GRID = "ddim:10,ddpm:100"
 NOT_FLOWS = ("diffusion", "act")  # LeRobot's own policies: their own settings, no objective
-# --quick for ACT: a tiny transformer (LeRobot's ACT takes none of the U-Net's arguments)
 STEP1 = (
     [f"independent:s{s}" for s in (1000, 2000, 3000)]
     + [f"cot:s{s}" for s in (1000, 2000, 3000)]
@@ -380,11 +379,13 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
     quick: list[str] = []
+    quick_of: dict[str, list[str]] = {}
     if a.quick:
         a.steps, a.save_freq, a.episodes = 3, 3, 2
-        quick = [*as_cli_args(TINY_NET), "--batch_size=8", "--policy.scheduler_warmup_steps=0", "--log_freq=1"]
-    # the --quick networks of LeRobot's baselines (common.py), the flows' TINY_NET otherwise
-    quick_of = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, *quick[len(as_cli_args(TINY_NET)):]]} if quick else {}
+        short = ["--batch_size=8", "--policy.scheduler_warmup_steps=0", "--log_freq=1"]
+        quick = [*as_cli_args(TINY_NET), *short]
+        # LeRobot's baselines take their own tiny networks (common.py), not the flows' TINY_NET
+        quick_of = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, *short]}
     extras = {}
     for e in a.extra:
         variant, _, args = e.partition("=")
