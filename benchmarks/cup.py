@@ -141,19 +141,19 @@ def seed_table(runs: list[dict]) -> str:
         cfm = by.get(("independent", objective, variant, seed))
         if method != "cot" or cfm is None:
             continue
+        # Runs of one objective at two budgets (variants) are paired and averaged apart.
+        kind = objective + (f" ({variant})" if variant not in ("", objective) else "")
         for x0 in cot["sweep"]["results"]:
             if (y := success(cfm["sweep"], x0["solver"], x0["nfe_setting"])) is not None:
-                paired.append(
-                    (objective, x0["solver"], x0["nfe_setting"], seed, x0["success_rate"] - y["success_rate"])
-                )
+                paired.append((kind, x0["solver"], x0["nfe_setting"], seed, x0["success_rate"] - y["success_rate"]))
     if paired:
         lines += ["", "| COT − CFM, paired by seed | setting | seeds | per seed | mean ± s.e. |",
                   "| --- | --- | --- | --- | ---: |"]  # fmt: skip
         keys = sorted({p[:3] for p in paired}, key=lambda k: (k[0], k[2] or 0, k[1]))
-        for objective, solver, nfe in keys:
-            ds = [(p[3], p[4]) for p in paired if p[:3] == (objective, solver, nfe)]
+        for kind, solver, nfe in keys:
+            ds = [(p[3], p[4]) for p in paired if p[:3] == (kind, solver, nfe)]
             m, s = mean_sem([d for _, d in ds])
-            lines.append(f"| {objective} | {solver} {nfe} | {', '.join(str(k) for k, _ in ds)} | "
+            lines.append(f"| {kind} | {solver} {nfe} | {', '.join(str(k) for k, _ in ds)} | "
                          f"{'; '.join(f'{d:+.3f}' for _, d in ds)} | {m:+.3f}" + (f" ± {s:.3f} |" if len(ds) > 1 else " |"))  # fmt: skip
     return "\n".join(lines) + "\n"
 

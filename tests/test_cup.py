@@ -101,9 +101,27 @@ def test_a_catch_ends_the_episode_and_counts_as_success():
 
 
 def test_missing_extra_names_it(monkeypatch):
+    """A MissingExtraError, which every command line prints as one line."""
+    from lerobot_cot.cli import MissingExtraError
+    from lerobot_cot.envs.cup import expert
+
     monkeypatch.setitem(sys.modules, "dm_control", None)
-    with pytest.raises(ImportError, match=r'pip install -e "\.\[cup\]"'):
+    monkeypatch.setitem(sys.modules, "dm_control.suite", None)
+    with pytest.raises(MissingExtraError, match=r"pip install 'lerobot_policy_cot\[cup\]'"):
         BallInCupEnv()
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    with pytest.raises(MissingExtraError, match=r"the cup expert needs 'stable_baselines3'.*\[cup\]"):
+        expert.train(Path("unused"), steps=1)
+
+
+def test_a_ball_that_starts_in_the_cup_is_no_catch_until_a_step_ends_there():
+    """The official score reads the steps' rewards: success and the maximum reward agree."""
+    env = BallInCupEnv(render_mode=None)
+    _, info = env.reset(seed=10012)  # one of the evaluation starts with the ball already in the cup
+    assert ball_in_cup(env.physics) and info["is_success"] is False
+    env.set_state(np.zeros(8))  # knocked out before the first step ends
+    _, reward, terminated, _, info = env.step(np.zeros(2))
+    assert (reward, terminated, info["is_success"]) == (0.0, False, False)
 
 
 @pytest.fixture(scope="module")
@@ -162,6 +180,14 @@ def test_expert_training_resumes_from_its_last_checkpoint(tiny_expert, tmp_path)
     assert expert.checkpoints(tmp_path) == [256, 512, 768]
     curve = __import__("json").loads((tmp_path / "curve.json").read_text())
     assert [row["step"] for row in curve] == [256, 512, 768]
+    again = expert.reevaluate(tmp_path, episodes=2)  # every checkpoint, seeded: it repeats exactly
+    assert [r["step"] for r in again] == [256, 512, 768] and [r["seconds"] for r in again] == [r["seconds"] for r in curve]
+    assert again == expert.reevaluate(tmp_path, episodes=2) and all(r["stochastic"]["episodes"] == 2 for r in again)
+    returns = [float(line.split(",")[0]) for line in (tmp_path / "monitor.csv").read_text().splitlines()
+               if line[:1].isdigit()]  # fmt: skip
+    rows = expert.return_curve(tmp_path, every=400)
+    assert [r["steps_to"] for r in rows][-1] == 768 and sum(r["episodes"] for r in rows) == len(returns) >= 3
+    assert np.isclose(sum(r["mean_return"] * r["episodes"] for r in rows), sum(returns))
 
 
 @pytest.fixture(scope="module")
@@ -238,3 +264,24 @@ def test_each_budget_run_is_evaluated_at_its_own_objectives_setting():
     assert cup.budget_grid("diffusion", ["--seed=1000"]) == "ddim:20"
     for objective in ("shortcut", "meanflow"):
         assert cup.budget_grid("independent", ["--seed=1", f"--policy.objective={objective}"]) == "euler:1"
+
+
+def test_paired_table_keeps_one_objectives_two_budgets_apart():
+    """Shortcut runs at 4,000 steps (variant `shortcut`) and at 10,000 (`shortcut10k`) are two rows of
+    COT − CFM, each averaged over its own seeds, never one mean over both budgets."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import cup
+
+    def run(method: str, variant: str, seed: int, steps: int, rate: float) -> dict:
+        results = [{"solver": "euler", "nfe_setting": 1, "success_rate": rate}]
+        return {"method": method, "variant": variant, "seed": seed, "steps": steps, "objective": "shortcut",
+                "sweep": {"results": results}}  # fmt: skip
+
+    runs = [run("independent", "shortcut", 1000, 4000, 0.8), run("cot", "shortcut", 1000, 4000, 0.7),
+            run("independent", "shortcut10k", 1000, 10000, 0.9), run("cot", "shortcut10k", 1000, 10000, 0.95),
+            run("independent", "shortcut10k", 2000, 10000, 0.9), run("cot", "shortcut10k", 2000, 10000, 0.8)]  # fmt: skip
+    rows = [line.split(" | ") for line in cup.seed_table(runs).splitlines() if line.startswith("| shortcut")]
+    assert [(r[0], r[2], r[4]) for r in rows] == [
+        ("| shortcut", "1000", "-0.100 |"),
+        ("| shortcut (shortcut10k)", "1000, 2000", "-0.025 ± 0.075 |"),
+    ]

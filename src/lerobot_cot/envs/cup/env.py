@@ -8,7 +8,9 @@ Observations: ``agent_pos`` = the cup's position and velocity (``CUP_NAMES``) an
 ``obs_type="state"``, ``environment_state`` = the ball's (``BALL_NAMES``), or with ``"pixels_agent_pos"`` a
 render in place of the ball. Actions are the cup's 2-D force in [-1, 1]; one step is dm_control's 20 ms control step; the reward is
 dm_control's (1 while the ball is in the cup, else 0), so an episode's maximum reward is the COT paper's
-score. ``info["is_success"]`` says whether the ball has been in the cup at any step so far. With
+score. ``info["is_success"]`` says whether a step so far has ended with the ball in the cup: the same
+rule, so success and the maximum reward agree. A ball that starts in the cup (about 1 start in 30) is
+not a catch until a step ends with it there. With
 ``terminate_on_success`` (the default, for evaluation) an episode ends at the catch; the PPO expert trains
 without it, on the reward of holding the ball.
 """
@@ -20,13 +22,13 @@ import os
 import numpy as np
 from gymnasium import Env, spaces
 
+from lerobot_cot.cli import require
 from lerobot_cot.envs.cup.task import (
     BALL_INDEX,
     BALL_NAMES,
     CUP_INDEX,
     CUP_NAMES,
     EPISODE_LENGTH,
-    MISSING_EXTRA,
     OBS_TYPES,
     TASK,
     register_gym_id,
@@ -39,11 +41,7 @@ __all__ = ["BallInCupEnv", "ball_in_cup"]
 def _suite():
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; dm_control reads it on import
-    try:
-        from dm_control import suite
-    except ImportError as e:
-        raise ImportError(MISSING_EXTRA) from e
-    return suite
+    return require("dm_control.suite", "cup", "the cup task")
 
 
 def ball_in_cup(physics) -> bool:
@@ -113,7 +111,7 @@ class BallInCupEnv(TaskText, Env):
             self._env.task.random.seed(seed)  # dm_control draws the ball's start from its task RNG
         self._env.reset()
         self._t = 0
-        self._caught = ball_in_cup(self.physics)
+        self._caught = False  # the start is no step: the official score reads the steps' rewards only
         return self._obs(), {"is_success": self._caught}
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:

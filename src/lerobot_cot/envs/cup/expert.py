@@ -6,7 +6,10 @@ checkpoint (``ppo_<steps>.zip`` with its ``vecnormalize_<steps>.pkl`` observatio
 ``save_every`` environment steps, and a rerun continues from the newest one; the episode returns go to
 ``monitor.csv`` and the evaluations to ``curve.json``.
 
-    python -m lerobot_cot.envs.cup.expert OUT --steps 2000000
+    python -m lerobot_cot.envs.cup.expert OUT --steps 1000000
+
+``--reevaluate`` evaluates every checkpoint again (and the final one) without training, e.g. after a
+change of the env's success rule; each evaluation seeds its own sampling, so it repeats exactly.
 """
 
 from __future__ import annotations
@@ -20,15 +23,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-MISSING = 'the cup expert needs stable-baselines3 and dm_control: pip install -e ".[cup]"'
+from lerobot_cot.cli import require
 
 
 def _sb3():
-    try:
-        import stable_baselines3
-    except ImportError as e:
-        raise ImportError(MISSING) from e
-    return stable_baselines3
+    return require("stable_baselines3", "cup", "the cup expert")
 
 
 def make_train_env(n_envs: int, seed: int, monitor: Path | None = None):
@@ -91,6 +90,14 @@ def act(model, venv, state: np.ndarray, deterministic: bool) -> np.ndarray:
 
 def evaluate(model, venv, episodes: int, seed: int, deterministic: bool) -> dict:
     """Success rate (ball in the cup at any step) and catch steps over ``episodes`` seeded episodes."""
+    import torch
+
+    with torch.random.fork_rng():  # seeded sampling that leaves training's random stream alone
+        torch.manual_seed(seed)
+        return _evaluate(model, venv, episodes, seed, deterministic)
+
+
+def _evaluate(model, venv, episodes: int, seed: int, deterministic: bool) -> dict:
     from lerobot_cot.envs.cup.env import BallInCupEnv
 
     env = BallInCupEnv(obs_type="state", render_mode=None)
@@ -150,10 +157,46 @@ def train(out: Path, steps: int, seed: int = 0, n_envs: int = 8, save_every: int
     return out
 
 
+def reevaluate(out: Path, episodes: int = 20) -> list[dict]:
+    """Evaluate every checkpoint in ``out`` again, as training did; ``curve.json`` keeps its seconds."""
+    curve_path = out / "curve.json"
+    old = {r["step"]: r for r in json.loads(curve_path.read_text())} if curve_path.is_file() else {}
+    curve = []
+    for step in checkpoints(out):
+        model, venv = load(out, step)
+        venv.training = False
+        curve.append({"step": step, "seconds": old.get(step, {}).get("seconds"),
+                      "stochastic": evaluate(model, venv, episodes, 10_000, deterministic=False),
+                      "deterministic": evaluate(model, venv, episodes, 10_000, deterministic=True)})  # fmt: skip
+        print(f"cup expert: step {step}: success {curve[-1]['stochastic']['success']:.2f} (sampled) / "
+              f"{curve[-1]['deterministic']['success']:.2f} (mean action)", flush=True)  # fmt: skip
+    curve_path.write_text(json.dumps(curve, indent=1))
+    return curve
+
+
+def return_curve(out: Path, every: int = 100_000) -> list[dict]:
+    """Mean episode return (steps in the cup, of 200) per ``every`` environment steps, from ``monitor.csv``.
+
+    The monitor watches the first training env; its episodes are spread evenly over the newest
+    checkpoint's steps (all envs together), which places each within a few hundred steps."""
+    returns = []
+    for line in (out / "monitor.csv").read_text().splitlines():
+        try:
+            returns.append(float(line.split(",")[0]))
+        except ValueError:  # the monitor's header lines
+            continue
+    total = checkpoints(out)[-1]
+    rows: dict[int, list[float]] = {}
+    for k, r in enumerate(returns, start=1):
+        rows.setdefault((k * total // len(returns) - 1) // every, []).append(r)
+    return [{"steps_to": min((b + 1) * every, total), "episodes": len(v), "mean_return": float(np.mean(v))}
+            for b, v in sorted(rows.items())]  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description="Train (or resume) the cup task's PPO expert.")
     p.add_argument("out", type=Path)
-    p.add_argument("--steps", type=int, default=2_000_000)
+    p.add_argument("--steps", type=int, default=1_000_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-envs", type=int, default=8)
     p.add_argument("--save-every", type=int, default=100_000)
@@ -163,8 +206,15 @@ def main(argv: list[str] | None = None) -> None:
         default=100,
         help="episodes (env seeds from 10000) of the final success rate, written to final.json",
     )
+    p.add_argument(
+        "--reevaluate", action="store_true", help="evaluate every checkpoint again (curve.json) instead of training"
+    )
     a = p.parse_args(argv)
-    train(a.out, a.steps, a.seed, a.n_envs, a.save_every)
+    if a.reevaluate:
+        reevaluate(a.out)
+    else:
+        train(a.out, a.steps, a.seed, a.n_envs, a.save_every)
+    (a.out / "returns.json").write_text(json.dumps(return_curve(a.out), indent=1))
     if a.final_episodes > 0:
         final_evaluation(a.out, a.final_episodes)
 

@@ -18,7 +18,6 @@ BALL_NAMES = ["ball_x", "ball_z", "ball_vx", "ball_vz"]
 CUP_INDEX, BALL_INDEX = [0, 1, 4, 5], [2, 3, 6, 7]  # their places in STATE_NAMES
 OBS_TYPES = ("state", "pixels_agent_pos")
 TASK = "Swing the ball into the cup."  # the datasets' task string and the env's task_description
-MISSING_EXTRA = 'the cup task needs dm_control: pip install -e ".[cup]"'
 
 
 def register_gym_id() -> None:
