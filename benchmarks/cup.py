@@ -1,11 +1,13 @@
 """Ball-in-cup (the COT paper's ``cup``): CFM, COT, OT-CFM and LeRobot's Diffusion Policy, several seeds.
 
-State observations (the 8-number physics state), the sampled PPO expert's 100 demonstrations
+State observations (the cup's 4 numbers as ``observation.state``, the ball's as
+``observation.environment_state``), the sampled PPO expert's 100 demonstrations
 (``lerobot-cot-cup-demos``, made in ``<work>/demos`` with the expert in ``<work>/expert`` when absent),
 the paper's settings (horizon 16, 2 observations, 8 executed, batch 64, K = 64) on the CPU U-Net
 (64, 128, 256) of the Push-T rows (``configs/cup_state_<method>.json``), trained ``--steps`` through
 ``lerobot_cot.data.fast_data``. Every checkpoint is evaluated as the paper does: 150 env seeds from
-10000, each twice (2 torch seeds for the policy's noise), success = the ball in the cup within 200 steps.
+10000, each twice (2 torch seeds for the policy's noise), success = a step of 200 ends with the ball in
+the cup.
 Flows at euler 1 / 2, midpoint 2, euler 4; Diffusion Policy at DDIM 4 / 20 and DDPM 100; the one-step
 objectives (shortcut, meanflow) at euler 1 / 2 / 4. Trainings and sweeps resume and are skipped when done.
 
@@ -176,6 +178,9 @@ def main() -> None:
     p.add_argument("--parallel", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--save-freq", type=int, default=2000)
+    p.add_argument("--evaluate-only", action="store_true",
+                   help="train nothing: evaluate the checkpoints already there (after a change of the evaluation, "
+                        "with the old sweeps moved away)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="tiny network, 3 steps, 2 short episodes (a test)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
@@ -211,7 +216,8 @@ def main() -> None:
     def run_budget(job: tuple[str, str, str, int]) -> list[dict]:
         name, method, variant, seed = job
         work, extra = a.work / "budget", args_of(method, variant, seed)
-        train(work, name, method, a.budget_steps, a.save_freq, extra, a.threads, demos, CONFIG)
+        if not a.evaluate_only:
+            train(work, name, method, a.budget_steps, a.save_freq, extra, a.threads, demos, CONFIG)
         grid = budget_grid(method, extra)
         rows = []
         for ck in sorted((work / "train" / name / "checkpoints").glob("[0-9]*")):
@@ -223,7 +229,12 @@ def main() -> None:
     def run_job(job: tuple[str, str, str, int]) -> dict:
         name, method, variant, seed = job
         extra = args_of(method, variant, seed)
-        ckpt = train(a.work, name, method, a.steps, a.save_freq, extra, a.threads, demos, CONFIG)
+        if a.evaluate_only:
+            ckpt = a.work / "train" / name / "checkpoints" / "last" / "pretrained_model"
+            if not ckpt.is_dir():
+                raise FileNotFoundError(f"--evaluate-only: {name} has no checkpoint in {a.work / 'train'}")
+        else:
+            ckpt = train(a.work, name, method, a.steps, a.save_freq, extra, a.threads, demos, CONFIG)
         objective = objective_of(extra)
         result = sweep(
             a.work, name, method, ckpt, a.episodes, a.noise_seeds, a.threads, objective, quick=a.quick

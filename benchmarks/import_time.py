@@ -26,7 +26,8 @@ from pathlib import Path
 from common import save_report
 
 BASE = "import lerobot.configs.policies, lerobot.envs.configs, lerobot.processor"
-HEAVY = ("mujoco", "gymnasium_robotics", "tslearn", "zarr", "gym_pusht", "scipy", "sklearn", "matplotlib")
+HEAVY = ("mujoco", "gymnasium_robotics", "tslearn", "zarr", "gym_pusht", "scipy", "sklearn", "matplotlib",
+         "dm_control", "stable_baselines3")
 PLUGIN = "import lerobot_policy_cot"
 # prints: the whole import's seconds, the seconds of the part after the baseline, the heavy modules loaded
 PROBE = (

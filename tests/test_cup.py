@@ -251,6 +251,19 @@ def test_cup_benchmark_quick_table_and_paired_difference(tiny_demos, tmp_path):
         cot, cfm = ({(x["solver"], x["nfe_setting"]): x["success_rate"] for x in runs[n]["sweep"]["results"]}
                     for n in ("cot_s1", "independent_s1"))  # fmt: skip
         assert line.split(" | ")[3] == f"{cot[(solver, int(nfe))] - cfm[(solver, int(nfe))]:+.3f}"
+    # --evaluate-only trains nothing and, with the sweep moved away, evaluates the same checkpoint again
+    work = tmp_path / "work"
+    (work / "sweep" / "independent_s1").rename(work / "old_sweep")
+    trained = sorted(p.name for p in (work / "train" / "independent_s1" / "checkpoints").iterdir())
+    again = subprocess.run([*cmd[:-4], "--jobs", "independent:s1", "--evaluate-only", "--out", str(tmp_path / "again")],
+                           capture_output=True, text=True, timeout=900, cwd=root)  # fmt: skip
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert sorted(p.name for p in (work / "train" / "independent_s1" / "checkpoints").iterdir()) == trained
+    redo = json.loads((tmp_path / "again" / "runs.json").read_text())["runs"][0]["sweep"]["results"]
+    assert [x["success_rate"] for x in redo] == [x["success_rate"] for x in runs["independent_s1"]["sweep"]["results"]]
+    missing = subprocess.run([*cmd[:-4], "--jobs", "cot:s2", "--evaluate-only"], capture_output=True, text=True,
+                             timeout=300, cwd=root)  # fmt: skip
+    assert missing.returncode != 0 and "cot_s2 has no checkpoint" in missing.stderr
 
 
 def test_each_budget_run_is_evaluated_at_its_own_objectives_setting():

@@ -38,6 +38,8 @@ def test_env_config_registers_its_gym_id_when_asked_and_builds_lazily():
     code = (
         "import sys, gymnasium as gym, lerobot_policy_cot\n"
         "from lerobot.envs.factory import make_env_config\n"
+        "cup = make_env_config('cup')\n"
+        "assert cup.gym_id in gym.registry and 'dm_control' not in sys.modules\n"
         "cfg = make_env_config('pointmaze')\n"
         "assert 'mujoco' not in sys.modules\n"
         "assert cfg.gym_id in gym.registry\n"

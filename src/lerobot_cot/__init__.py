@@ -6,7 +6,7 @@ processor step, and nothing heavier: LeRobot resolves
 ``policy.modeling_cot.CotPolicy`` and ``policy.processor_cot.make_cot_pre_post_processors`` by naming
 convention when a policy is built; SciPy, MuJoCo and the evaluation tools load when first used.
 
-Subpackages: ``core`` (pure math), ``policy`` (LeRobot glue), ``envs`` (the maze task), ``data``
+Subpackages: ``core`` (pure math), ``policy`` (LeRobot glue), ``envs`` (the maze and cup tasks), ``data``
 (Push-T converter, in-memory frames), ``eval`` (NFE sweeps, maze evaluation, Trajectory Variance).
 """
 
