@@ -136,6 +136,7 @@ def tiny_expert(tmp_path_factory):
 
 @pytest.mark.slow
 def test_demos_write_a_dataset_deterministic_by_seed(tiny_expert, tmp_path):
+    import torch
     from lerobot.datasets import LeRobotDataset
 
     from lerobot_cot.envs.cup.demos import generate
@@ -150,10 +151,8 @@ def test_demos_write_a_dataset_deterministic_by_seed(tiny_expert, tmp_path):
     assert a.meta.total_episodes == 3 and a.meta.features["observation.state"]["names"] == CUP_NAMES
     assert a.meta.features["observation.environment_state"]["names"] == BALL_NAMES
     assert a.meta.fps == 50 and len(a) == sum(e["catch_step"] for e in first["episodes"])
-    for i in (0, len(a) - 1):
-        assert torch_equal(a[i]["observation.state"], b[i]["observation.state"])
-        assert torch_equal(a[i]["observation.environment_state"], b[i]["observation.environment_state"])
-        assert torch_equal(a[i]["action"], b[i]["action"])
+    for key in ("observation.state", "observation.environment_state", "action"):  # every frame
+        assert torch_equal(torch.stack(list(a.hf_dataset[key])), torch.stack(list(b.hf_dataset[key]))), key
     last = a[len(a) - 1]
     assert bool(last["next.success"]) and bool(last["next.done"])  # every kept episode ends at its catch
     with pytest.raises(FileExistsError):
