@@ -241,8 +241,9 @@ def main() -> None:
         )
         result["path"] = hide_work(str(result["path"]), a.work)
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": last_step(a.work / "train" / name),
-                **({"objective": objective} if method != "diffusion" else {}), "command": command(job, f"--steps {a.steps} --jobs"),
-                "extra": extra, "coupling_stats": coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
+                **({"objective": objective} if method != "diffusion" else {}),
+                "command": hide_work(command(job, f"--steps {a.steps} --jobs"), a.work),
+                "extra": [hide_work(e, a.work) for e in extra], "coupling_stats": coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
 
     with ThreadPoolExecutor(a.parallel) as pool:
         curves = dict(zip([j[0] for j in budget], pool.map(run_budget, budget), strict=True))
