@@ -34,7 +34,7 @@ from pathlib import Path
 
 from common import ROOT, TINY_NET, as_cli_args, hide_work, mean_sem, write_json
 from pusht_evidence import coupling_stats, objective_of, parse_job
-from resumable_train import last_step, train
+from resumable_train import last_checkpoint, last_step, train
 
 from lerobot_cot.eval.settings import load_results
 
@@ -109,14 +109,15 @@ def budget_table(curves: dict[str, list[dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def variant_tag(objective: str, variant: str) -> str:
+    """`` (<variant>)`` unless the variant is empty or only names the objective (as ``shortcut`` does)."""
+    return f" ({variant})" if variant not in ("", objective) else ""
+
+
 def label(r: dict) -> str:
     objective = r.get("objective", "flow")
     base = {"independent": "CFM", "cot": "COT", "ot": "OT-CFM", "diffusion": "Diffusion Policy"}[r["method"]]
-    return (
-        base
-        + (f" {objective}" if objective != "flow" else "")
-        + (f" ({r['variant']})" if r["variant"] not in ("", objective) else "")  # "shortcut" names the objective
-    )
+    return base + (f" {objective}" if objective != "flow" else "") + variant_tag(objective, r["variant"])
 
 
 def seed_table(runs: list[dict]) -> str:
@@ -144,7 +145,7 @@ def seed_table(runs: list[dict]) -> str:
         if method != "cot" or cfm is None:
             continue
         # Runs of one objective at two budgets (variants) are paired and averaged apart.
-        kind = objective + (f" ({variant})" if variant not in ("", objective) else "")
+        kind = objective + variant_tag(objective, variant)
         for x0 in cot["sweep"]["results"]:
             if (y := success(cfm["sweep"], x0["solver"], x0["nfe_setting"])) is not None:
                 paired.append((kind, x0["solver"], x0["nfe_setting"], seed, x0["success_rate"] - y["success_rate"]))
@@ -230,7 +231,7 @@ def main() -> None:
         name, method, variant, seed = job
         extra = args_of(method, variant, seed)
         if a.evaluate_only:
-            ckpt = a.work / "train" / name / "checkpoints" / "last" / "pretrained_model"
+            ckpt = last_checkpoint(a.work, name)
             if not ckpt.is_dir():
                 raise FileNotFoundError(f"--evaluate-only: {name} has no checkpoint in {a.work / 'train'}")
         else:

@@ -38,7 +38,7 @@ from common import (
     repo_path,
     write_json,
 )
-from resumable_train import last_step, train
+from resumable_train import last_checkpoint, last_step, train
 
 from lerobot_cot.eval.settings import load_results
 
@@ -433,7 +433,7 @@ def main() -> None:
             done = a.work / "sweep" / name / "nfe_sweep.json"
             if done.is_file() and last_step(a.work / "train" / name) == a.steps:
                 extra = [f"--seed={seed}", *variant_args(method, variant, seed)]
-                ckpt = a.work / "train" / name / "checkpoints" / "last" / "pretrained_model"
+                ckpt = last_checkpoint(a.work, name)
                 runs.append(record(job, extra, ckpt, load_results(done)["checkpoints"][0]))
     else:
         with ThreadPoolExecutor(a.parallel) as pool:

@@ -32,6 +32,11 @@ def last_step(out: Path) -> int | None:
     return int(json.loads(state.read_text())["step"])
 
 
+def last_checkpoint(work: Path, name: str) -> Path:
+    """``work/train/<name>``'s newest ``pretrained_model`` folder (the one :func:`train` returns)."""
+    return work / "train" / name / "checkpoints" / "last" / "pretrained_model"
+
+
 def train(work: Path, name: str, method: str, steps: int, save_freq: int, extra: list[str],
           threads: int = 1, dataset_root: Path | None = None, config: str = "pusht_keypoints") -> Path:
     """Train (or finish) ``work/train/<name>``; returns its last ``pretrained_model`` folder."""
@@ -39,7 +44,7 @@ def train(work: Path, name: str, method: str, steps: int, save_freq: int, extra:
     log = work / "logs" / f"train_{name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     done = last_step(out)
-    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    ckpt = last_checkpoint(work, name)
     if done is not None and done >= steps:
         return ckpt
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))

@@ -25,6 +25,8 @@ import numpy as np
 
 from lerobot_cot.cli import require
 
+EVAL_SEED = 10_000  # the paper's test seeds, as the policies' evaluation
+
 
 def _sb3():
     return require("stable_baselines3", "cup", "the cup expert")
@@ -92,28 +94,35 @@ def evaluate(model, venv, episodes: int, seed: int, deterministic: bool) -> dict
     """Success rate (ball in the cup at any step) and catch steps over ``episodes`` seeded episodes."""
     import torch
 
-    with torch.random.fork_rng():  # seeded sampling that leaves training's random stream alone
-        torch.manual_seed(seed)
-        return _evaluate(model, venv, episodes, seed, deterministic)
-
-
-def _evaluate(model, venv, episodes: int, seed: int, deterministic: bool) -> dict:
     from lerobot_cot.envs.cup.env import BallInCupEnv
 
     env = BallInCupEnv(obs_type="state", render_mode=None)
     catches = []
-    for e in range(episodes):
-        obs, info = env.reset(seed=seed + e)
-        steps, done = 0, False
-        while not done:
-            obs, _, terminated, truncated, info = env.step(act(model, venv, env.state(), deterministic))
-            steps, done = steps + 1, terminated or truncated
-        catches.append(steps if info["is_success"] else None)
+    with torch.random.fork_rng():  # seeded sampling that leaves training's random stream alone
+        torch.manual_seed(seed)
+        for e in range(episodes):
+            obs, info = env.reset(seed=seed + e)
+            steps, done = 0, False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(act(model, venv, env.state(), deterministic))
+                steps, done = steps + 1, terminated or truncated
+            catches.append(steps if info["is_success"] else None)
     caught = [c for c in catches if c is not None]
     return {
         "episodes": episodes, "seed": seed, "deterministic": deterministic,
         "success": len(caught) / episodes, "mean_catch_step": float(np.mean(caught)) if caught else None,
     }  # fmt: skip
+
+
+def evaluate_both(model, venv, episodes: int) -> dict:
+    """Success with the sampled actions and with their mean, over ``episodes`` from env seed 10000."""
+    return {"stochastic": evaluate(model, venv, episodes, EVAL_SEED, deterministic=False),
+            "deterministic": evaluate(model, venv, episodes, EVAL_SEED, deterministic=True)}  # fmt: skip
+
+
+def _success_line(row: dict) -> str:
+    return (f"success {row['stochastic']['success']:.2f} (sampled) / "
+            f"{row['deterministic']['success']:.2f} (mean action)")  # fmt: skip
 
 
 def train(out: Path, steps: int, seed: int = 0, n_envs: int = 8, save_every: int = 100_000,
@@ -146,14 +155,11 @@ def train(out: Path, steps: int, seed: int = 0, n_envs: int = 8, save_every: int
         model.save(str(out / f"ppo_{step}.zip"))
         venv.save(str(out / f"vecnormalize_{step}.pkl"))
         venv.training = False
-        row = {"step": step, "seconds": round(time.time() - start, 1),
-               "stochastic": evaluate(model, venv, eval_episodes, 10_000, deterministic=False),
-               "deterministic": evaluate(model, venv, eval_episodes, 10_000, deterministic=True)}  # fmt: skip
+        row = {"step": step, "seconds": round(time.time() - start, 1), **evaluate_both(model, venv, eval_episodes)}
         venv.training = True
         curve.append(row)
         curve_path.write_text(json.dumps(curve, indent=1))
-        print(f"cup expert: step {step}: success {row['stochastic']['success']:.2f} (sampled) / "
-              f"{row['deterministic']['success']:.2f} (mean action), {row['seconds']} s", flush=True)
+        print(f"cup expert: step {step}: {_success_line(row)}, {row['seconds']} s", flush=True)
     return out
 
 
@@ -165,11 +171,8 @@ def reevaluate(out: Path, episodes: int = 20) -> list[dict]:
     for step in checkpoints(out):
         model, venv = load(out, step)
         venv.training = False
-        curve.append({"step": step, "seconds": old.get(step, {}).get("seconds"),
-                      "stochastic": evaluate(model, venv, episodes, 10_000, deterministic=False),
-                      "deterministic": evaluate(model, venv, episodes, 10_000, deterministic=True)})  # fmt: skip
-        print(f"cup expert: step {step}: success {curve[-1]['stochastic']['success']:.2f} (sampled) / "
-              f"{curve[-1]['deterministic']['success']:.2f} (mean action)", flush=True)  # fmt: skip
+        curve.append({"step": step, "seconds": old.get(step, {}).get("seconds"), **evaluate_both(model, venv, episodes)})
+        print(f"cup expert: step {step}: {_success_line(curve[-1])}", flush=True)
     curve_path.write_text(json.dumps(curve, indent=1))
     return curve
 
@@ -223,15 +226,9 @@ def final_evaluation(out: Path, episodes: int = 100) -> dict:
     """The newest checkpoint's success over ``episodes`` episodes from env seed 10000, sampled and mean."""
     model, venv = load(out)
     venv.training = False
-    row = {"step": checkpoints(out)[-1],
-           "stochastic": evaluate(model, venv, episodes, 10_000, deterministic=False),
-           "deterministic": evaluate(model, venv, episodes, 10_000, deterministic=True)}  # fmt: skip
+    row = {"step": checkpoints(out)[-1], **evaluate_both(model, venv, episodes)}
     (out / "final.json").write_text(json.dumps(row, indent=1))
-    print(
-        f"cup expert: step {row['step']}, {episodes} episodes: success {row['stochastic']['success']:.2f} "
-        f"(sampled) / {row['deterministic']['success']:.2f} (mean action)",
-        flush=True,
-    )
+    print(f"cup expert: step {row['step']}, {episodes} episodes: {_success_line(row)}", flush=True)
     return row
 
 
