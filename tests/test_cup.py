@@ -189,6 +189,25 @@ def test_expert_training_resumes_from_its_last_checkpoint(tiny_expert, tmp_path)
     assert np.isclose(sum(r["mean_return"] * r["episodes"] for r in rows), sum(returns))
 
 
+def test_expert_training_from_scratch_repeats_its_weights(tiny_expert, tmp_path):
+    """The docs say a run from scratch gives the same expert again (and so the same demonstrations); a
+    second seed gives another one."""
+    import torch
+
+    from lerobot_cot.envs.cup import expert
+
+    def weights(out: Path) -> dict:
+        return expert.load(out, 256)[0].policy.state_dict()
+
+    expert.train(tmp_path / "again", steps=256, n_envs=1, save_every=256, eval_episodes=1)
+    expert.train(tmp_path / "seed1", steps=256, seed=1, n_envs=1, save_every=256, eval_episodes=1)
+    first, again, other = weights(tiny_expert), weights(tmp_path / "again"), weights(tmp_path / "seed1")
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert not all(torch.equal(first[k], other[k]) for k in first)
+    venv_first, venv_again = expert.load(tiny_expert, 256)[1], expert.load(tmp_path / "again", 256)[1]
+    assert np.array_equal(venv_first.obs_rms.mean, venv_again.obs_rms.mean)
+
+
 @pytest.fixture(scope="module")
 def tiny_demos(tiny_expert, tmp_path_factory):
     """Four demonstrations of the tiny expert (its lucky catches), as the demos tool writes them."""
