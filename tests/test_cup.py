@@ -196,15 +196,14 @@ def test_expert_training_from_scratch_repeats_its_weights(tiny_expert, tmp_path)
 
     from lerobot_cot.envs.cup import expert
 
-    def weights(out: Path) -> dict:
-        return expert.load(out, 256)[0].policy.state_dict()
-
     expert.train(tmp_path / "again", steps=256, n_envs=1, save_every=256, eval_episodes=1)
     expert.train(tmp_path / "seed1", steps=256, seed=1, n_envs=1, save_every=256, eval_episodes=1)
-    first, again, other = weights(tiny_expert), weights(tmp_path / "again"), weights(tmp_path / "seed1")
+    (first, venv_first), (again, venv_again), (other, _) = (
+        expert.load(out, 256) for out in (tiny_expert, tmp_path / "again", tmp_path / "seed1")
+    )
+    first, again, other = (m.policy.state_dict() for m in (first, again, other))
     assert all(torch.equal(first[k], again[k]) for k in first)
     assert not all(torch.equal(first[k], other[k]) for k in first)
-    venv_first, venv_again = expert.load(tiny_expert, 256)[1], expert.load(tmp_path / "again", 256)[1]
     assert np.array_equal(venv_first.obs_rms.mean, venv_again.obs_rms.mean)
 
 
