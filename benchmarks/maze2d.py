@@ -98,7 +98,8 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
     for r in rows:
         cells = [mean_sem_cell(r[key], r[f"{key}_sem_over_seeds"], fmt) for _, key, fmt in METRICS]
         split, won = (", ".join(f"{k} {mean_sem_cell(m, e, '{:.2f}')}" for k, (m, e) in r.get(key, {}).items()
-                                if r["route_histogram"][k]) or "-" for key in ("route_shares", "successful_route_shares"))  # fmt: skip
+                                if r["route_histogram"][k] and math.isfinite(m)) or "-"
+                      for key in ("route_shares", "successful_route_shares"))  # fmt: skip
         unswung = mean_sem_cell(*r["mixed_without_overshoots"], "{:.2f}") if "mixed_without_overshoots" in r else "-"
         lines.append(f"| {r['method']} | {r['setting']} | {r['seeds']} | " + " | ".join(cells)
                      + f" | {split} | {won} | {unswung} | {_hist(r['route_histogram'])} |")  # fmt: skip
@@ -150,8 +151,10 @@ def _demonstrated_routes(demos: dict) -> list[str]:
     return [k for k, v in demos["route_counts"].items() if v and k not in ("mixed", "none")]
 
 
-def _share(result: dict, route: str, key: str = "route_counts") -> float:
-    return result[key].get(route, 0) / max(sum(result[key].values()), 1)
+def _share(result: dict, route: str, key: str = "route_counts") -> float | None:
+    """The route's share of the histogram ``key``; None for an empty one (no successful rollout has no split)."""
+    total = sum(result[key].values())
+    return result[key].get(route, 0) / total if total else None
 
 
 def recorded_runs(path: Path, settings: dict) -> dict[tuple[str, int], dict]:

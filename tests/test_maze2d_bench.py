@@ -82,6 +82,21 @@ def test_route_shares_of_successful_rollouts_beside_those_of_all():
     assert "successful_route_shares" not in rows[0] and "| via A 0.60 ± 0.00, via B 0.40 ± 0.00 | - |" in table
 
 
+def test_no_successful_rollout_has_no_share_of_successful_rollouts():
+    # ACT's medium run: every rollout on one route, none reaching the goal; a split over no rollouts is
+    # undefined, not "0.00 on every route"
+    none = _run(0.0, float("nan"), 10, 0)
+    none["results"][0][maze2d.WON] = {"via A": 0, "via B": 0, "mixed": 0}
+    rows, table = maze2d.summarise({("act", 1): none}, DEMOS)
+    assert math.isnan(rows[0]["successful_route_shares"]["via A"][0])
+    assert "| via A 1.00 | - |" in table
+    # beside a seed with successes the mean is over the seeds that have a split
+    some = _run(0.5, 300, 6, 4)
+    some["results"][0][maze2d.WON] = {"via A": 1, "via B": 4, "mixed": 0}
+    rows, _ = maze2d.summarise({("act", 1): none, ("act", 2): some}, DEMOS)
+    assert math.isclose(rows[0]["successful_route_shares"]["via A"][0], 0.2)
+
+
 def test_recorded_runs_from_before_the_step_fix_count_one_more_step_once(tmp_path):
     import json
 
