@@ -133,7 +133,8 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
             for _, key, _ in METRICS:
                 row[key], row[f"{key}_sem_over_seeds"] = mean_sem(
                     [a[key] - b[key] if a.get(key) is not None and b.get(key) is not None else None for a, b in pairs])
-            row["route_shares"] = {r: mean_sem([_share(a, r) - _share(b, r) for a, b in pairs]) for r in routes}
+            row["route_shares"] = {r: mean_sem([x - y if (x := _share(a, r)) is not None and (y := _share(b, r)) is not None
+                                                else None for a, b in pairs]) for r in routes}  # fmt: skip
             rows.append(row)
     if not rows:
         return rows, ""
@@ -152,7 +153,7 @@ def _demonstrated_routes(demos: dict) -> list[str]:
 
 
 def _share(result: dict, route: str, key: str = "route_counts") -> float | None:
-    """The route's share of the histogram ``key``; None for an empty one (no successful rollout has no split)."""
+    """The route's share of the histogram ``key``; None when it is empty (no successful rollout: no split)."""
     total = sum(result[key].values())
     return result[key].get(route, 0) / total if total else None
 
