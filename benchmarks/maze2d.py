@@ -133,8 +133,8 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
             for _, key, _ in METRICS:
                 row[key], row[f"{key}_sem_over_seeds"] = mean_sem(
                     [a[key] - b[key] if a.get(key) is not None and b.get(key) is not None else None for a, b in pairs])
-            row["route_shares"] = {r: mean_sem([x - y if (x := _share(a, r)) is not None and (y := _share(b, r)) is not None
-                                                else None for a, b in pairs]) for r in routes}  # fmt: skip
+            # over all rollouts, never an empty histogram (every rollout has a route label), so no None here
+            row["route_shares"] = {r: mean_sem([_share(a, r) - _share(b, r) for a, b in pairs]) for r in routes}
             rows.append(row)
     if not rows:
         return rows, ""
