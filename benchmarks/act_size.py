@@ -8,6 +8,7 @@ env-state copy) and ACT at LeRobot's default size and at smaller sizes: paramete
 
     python benchmarks/act_size.py --steps 5
     python benchmarks/act_size.py --task maze2d --steps 5
+    python benchmarks/act_size.py --act-chunk 100 --steps 3   # the chunk ACT recommends with temporal ensembling
 """
 
 import argparse
@@ -39,13 +40,13 @@ def inputs(task: str) -> dict[str, PolicyFeature]:
             "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(env,))}  # fmt: skip
 
 
-def batch(policy_type: str, task: str, b: int = 64) -> dict[str, torch.Tensor]:
+def batch(policy_type: str, task: str, b: int = 64, chunk: int | None = None) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     obs = 2 if policy_type == "cot" else 1
     out = {k: torch.randn(b, obs, *f.shape, generator=g) for k, f in inputs(task).items()}
     if policy_type == "act":
         out = {k: v[:, 0] for k, v in out.items()}
-    chunk = TASKS[task][2]
+    chunk = chunk or TASKS[task][2]
     out["action"] = torch.rand(b, chunk, 2, generator=g) * 2 - 1
     out["action_is_pad"] = torch.zeros(b, chunk, dtype=torch.bool)
     return out
@@ -75,26 +76,31 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=5, help="timed steps per model (after the counted one)")
     p.add_argument("--task", default="pusht", choices=sorted(TASKS), help="whose features, chunk and U-Net")
+    p.add_argument("--act-chunk", type=int, default=None,
+                   help="ACT's chunk (default: the task's); the U-Net keeps the task's horizon")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="one timed step, the two smallest ACT sizes (a test)")
     a = p.parse_args()
+    if a.act_chunk is not None and a.act_chunk < 1:
+        p.error("--act-chunk must be a positive number of actions")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     sizes = ACT_SIZES[-2:] if a.quick else ACT_SIZES
     steps = 1 if a.quick else a.steps
     _, _, chunk, dims = TASKS[a.task]
+    act_chunk = a.act_chunk or chunk
     extra = {"horizon": chunk, "n_action_steps": 50, "drop_n_last_frames": 9} if a.task == "maze2d" else {}
     unet = CotPolicy(CotConfig(input_features=inputs(a.task), output_features=OUTPUTS, coupling="independent",
                                down_dims=dims, device="cpu", **extra))  # fmt: skip
     models = [(f"cot U-Net {dims}", unet, "cot")]
     for name, dim, ff, enc, vae in sizes:
-        cfg = ACTConfig(input_features=inputs(a.task), output_features=OUTPUTS, chunk_size=chunk,
-                        n_action_steps=8 if a.task == "pusht" else 50, dim_model=dim, dim_feedforward=ff,
+        cfg = ACTConfig(input_features=inputs(a.task), output_features=OUTPUTS, chunk_size=act_chunk,
+                        n_action_steps=min(8 if a.task == "pusht" else 50, act_chunk), dim_model=dim, dim_feedforward=ff,
                         n_encoder_layers=enc, n_vae_encoder_layers=vae, pretrained_backbone_weights=None, device="cpu")  # fmt: skip
-        models.append((f"ACT {name}", ACTPolicy(cfg), "act"))
+        models.append((f"ACT {name}" + (f", chunk {act_chunk}" if act_chunk != chunk else ""), ACTPolicy(cfg), "act"))
     print(f"| model | parameters | training GFLOPs per step (batch 64) | seconds per step (mean ± s.e., {steps} steps) |")
     print("| --- | ---: | ---: | ---: |")
     for name, policy, kind in models:
-        flops, seconds = step_cost(policy, batch(kind, a.task), steps)
+        flops, seconds = step_cost(policy, batch(kind, a.task, chunk=act_chunk if kind == "act" else None), steps)
         m, s = mean_sem(seconds)
         n = sum(p.numel() for p in policy.parameters())
         print(f"| {name} | {n / 1e6:.2f} M | {flops / 1e9:.1f} | {m:.3f}" + (f" ± {s:.3f} |" if s == s else " |"), flush=True)

@@ -1,22 +1,23 @@
-"""Ball-in-cup (the COT paper's ``cup``): CFM, COT, OT-CFM and LeRobot's Diffusion Policy, several seeds.
+"""Ball-in-cup (the COT paper's ``cup``): CFM, COT, OT-CFM and LeRobot's Diffusion Policy and ACT, several seeds.
 
 State observations (the cup's 4 numbers as ``observation.state``, the ball's as
 ``observation.environment_state``), the sampled PPO expert's 100 demonstrations
 (``lerobot-cot-cup-demos``, made in ``<work>/demos`` with the expert in ``<work>/expert`` when absent),
 the paper's settings (horizon 16, 2 observations, 8 executed, batch 64, K = 64) on the CPU U-Net
-(64, 128, 256) of the Push-T rows (``configs/cup_state_<method>.json``), trained ``--steps`` through
+(64, 128, 256) of the Push-T rows (``configs/cup_state_<method>.json``; ACT at the Push-T rows' 128/512, one
+observation), trained ``--steps`` through
 ``lerobot_cot.data.fast_data``. Every checkpoint is evaluated as the paper does: 150 env seeds from
-10000, each twice (2 torch seeds for the policy's noise), success = a step of 200 ends with the ball in
+10000, each twice (2 torch seeds for the policy's noise; ACT samples no noise, so once), success = a step of 200 ends with the ball in
 the cup.
-Flows at euler 1 / 2, midpoint 2, euler 4; Diffusion Policy at DDIM 4 / 20 and DDPM 100; the one-step
-objectives (shortcut, meanflow) at euler 1 / 2 / 4. Trainings and sweeps resume and are skipped when done.
+Flows at euler 1 / 2, midpoint 2, euler 4; Diffusion Policy at DDIM 4 / 20 and DDPM 100; ACT in its one pass
+per chunk; the one-step objectives (shortcut, meanflow) at euler 1 / 2 / 4. Trainings and sweeps resume and are skipped when done.
 
     python benchmarks/cup.py --work <work> --budget independent:s1000,cot:s1000 --budget-steps 12000 --out benchmarks/results/cup
     python benchmarks/cup.py --work <work> --steps <budget> --jobs independent:s1000,cot:s1000,... --out benchmarks/results/cup
 
-``--budget`` trains each job for ``--budget-steps`` (cosine schedule over them), keeps a checkpoint every
-``--save-freq`` steps and evaluates each at midpoint 2 (Diffusion Policy at DDIM 20; the shortcut and
-MeanFlow objectives at euler 1, their target), writing ``budget.{json,md}``; the budget is the last
+``--budget`` trains each job for ``--budget-steps`` (the flows' and DP's cosine schedule over them; ACT has
+none), keeps a checkpoint every ``--save-freq`` steps and evaluates each at midpoint 2 (Diffusion Policy at
+DDIM 20, ACT in its one pass; the shortcut and MeanFlow objectives at euler 1, their target), writing ``budget.{json,md}``; the budget is the last
 checkpoint before the run gains less than 0.02. Job names as in ``pusht_evidence.py``:
 ``<method>[:<variant>]:s<seed>``, ``--extra VARIANT=ARGS`` for a variant's lerobot-train arguments.
 """
@@ -32,8 +33,8 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from common import ROOT, TINY_NET, as_cli_args, hide_work, mean_sem, write_json
-from pusht_evidence import coupling_stats, objective_of, parse_job
+from common import ACT_QUICK, ROOT, TINY_NET, as_cli_args, hide_work, mean_sem, write_json
+from pusht_evidence import NOT_FLOWS, coupling_stats, objective_of, parse_job
 from resumable_train import last_checkpoint, last_step, train
 
 from lerobot_cot.eval.settings import load_results
@@ -41,6 +42,7 @@ from lerobot_cot.eval.settings import load_results
 FLOW_GRID = "euler:1,euler:2,midpoint:2,euler:4"
 OBJECTIVE_GRID = "euler:1,euler:2,euler:4"
 DIFFUSION_GRID = "ddim:4,ddim:20,ddpm:100"
+ACT_GRID = "act:1"
 BUDGET_SETTING = "midpoint:2"
 START_SEED = 10_000  # the paper's test seeds
 CONFIG = "cup_state"
@@ -55,6 +57,11 @@ def ensure_demos(work: Path) -> Path:
     return demos
 
 
+def noise_seeds_of(method: str, noise_seeds: int) -> int:
+    """Torch seeds per env seed: ACT's latent is zero at inference, so a second seed would repeat every rollout."""
+    return 1 if method == "act" else noise_seeds
+
+
 def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, noise_seeds: int, threads: int,
           objective: str = "flow", grid: str | None = None, quick: bool = False) -> dict:  # fmt: skip
     """Evaluate one checkpoint on the cup protocol (``<work>/sweep/<name>/nfe_sweep.json``, reused when there)."""
@@ -63,15 +70,12 @@ def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, noise_s
     if done.is_file():
         return load_results(done)["checkpoints"][0]
     if grid is None:
-        grid = (
-            DIFFUSION_GRID
-            if method == "diffusion"
-            else (FLOW_GRID if objective == "flow" else OBJECTIVE_GRID)
-        )
+        own = {"diffusion": DIFFUSION_GRID, "act": ACT_GRID}
+        grid = own.get(method, FLOW_GRID if objective == "flow" else OBJECTIVE_GRID)
     cmd = [
         sys.executable, "-m", "lerobot_cot.eval.nfe_sweep", str(ckpt), f"--out={out}", f"--labels={name}",
         "--env=cup", f"--grid={grid}", f"--episodes={episodes}", f"--episodes-high-nfe={episodes}",
-        "--low-nfe-max=1000", f"--seed={START_SEED}", f"--noise-seeds={noise_seeds}",
+        "--low-nfe-max=1000", f"--seed={START_SEED}", f"--noise-seeds={noise_seeds_of(method, noise_seeds)}",
         f"--batch-size={min(50, episodes)}",
     ] + (["--episode-length=20"] if quick else [])  # fmt: skip
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
@@ -89,10 +93,12 @@ def success(result: dict, solver: str, nfe: int | None) -> dict | None:
 
 def budget_grid(method: str, extra: list[str]) -> str:
     """The one setting a budget run's checkpoints are evaluated at: midpoint 2 for the flow objective,
-    DDIM 20 for Diffusion Policy, euler 1 (their target, as on Push-T) for the shortcut and MeanFlow
-    objectives."""
+    DDIM 20 for Diffusion Policy, ACT's one pass, euler 1 (their target, as on Push-T) for the shortcut and
+    MeanFlow objectives."""
     if method == "diffusion":
         return "ddim:20"
+    if method == "act":
+        return ACT_GRID
     return BUDGET_SETTING if objective_of(extra) == "flow" else "euler:1"
 
 
@@ -116,7 +122,7 @@ def variant_tag(objective: str, variant: str) -> str:
 
 def label(r: dict) -> str:
     objective = r.get("objective", "flow")
-    base = {"independent": "CFM", "cot": "COT", "ot": "OT-CFM", "diffusion": "Diffusion Policy"}[r["method"]]
+    base = {"independent": "CFM", "cot": "COT", "ot": "OT-CFM", "diffusion": "Diffusion Policy", "act": "ACT"}[r["method"]]
     return base + (f" {objective}" if objective != "flow" else "") + variant_tag(objective, r["variant"])
 
 
@@ -200,6 +206,8 @@ def main() -> None:
         key = f"{method}:{variant}" if variant else method
         if variant and key not in extras:
             raise ValueError(f"job {key}:s{seed}: no --extra {key}=...")
+        if method == "act":  # ACT's own tiny network: none of the U-Net's arguments apply
+            return [f"--seed={seed}", *(ACT_QUICK if a.quick else []), *extras.get(key, [])]
         extra = [f"--seed={seed}", *quick, *extras.get(key, [])]
         if method == "diffusion":  # LeRobot's diffusion config has no coupler or time embedding of ours
             extra = [e for e in extra if not e.startswith(("--policy.time_embed_dim", "--policy.spatial_softmax",
@@ -214,7 +222,7 @@ def main() -> None:
             " --quick" if a.quick else ""
         )
 
-    def run_budget(job: tuple[str, str, str, int]) -> list[dict]:
+    def run_budget(job: tuple[str, str, str, int]) -> dict:
         name, method, variant, seed = job
         work, extra = a.work / "budget", args_of(method, variant, seed)
         if not a.evaluate_only:
@@ -225,7 +233,8 @@ def main() -> None:
             r = sweep(work, f"{name}_{ck.name}", method, ck / "pretrained_model", a.episodes, a.noise_seeds,
                       a.threads, grid=grid, quick=a.quick)  # fmt: skip
             rows.append({"step": int(ck.name), **r["results"][0]})
-        return rows
+        # its own setting and noise seeds: budget.json's file-level ones are the flows'
+        return {"setting": grid, "noise_seeds": noise_seeds_of(method, a.noise_seeds), "curve": rows}
 
     def run_job(job: tuple[str, str, str, int]) -> dict:
         name, method, variant, seed = job
@@ -242,7 +251,7 @@ def main() -> None:
         )
         result["path"] = hide_work(str(result["path"]), a.work)
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": last_step(a.work / "train" / name),
-                **({"objective": objective} if method != "diffusion" else {}),
+                **({"objective": objective} if method not in NOT_FLOWS else {}),
                 "command": hide_work(command(job, f"--steps {a.steps} --jobs"), a.work),
                 "extra": [hide_work(e, a.work) for e in extra], "coupling_stats": coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
 
@@ -255,7 +264,7 @@ def main() -> None:
     if curves:
         old = a.out / "budget.json"
         kept = json.loads(old.read_text())["runs"] if old.is_file() else {}
-        kept.update({n: {"command": command(j, f"--budget-steps {a.budget_steps} --budget"), "curve": curves[n]}
+        kept.update({n: {"command": command(j, f"--budget-steps {a.budget_steps} --budget"), **curves[n]}
                      for n, j in zip(curves, budget, strict=True)})  # fmt: skip
         for v in kept.values():
             for r in v["curve"]:

@@ -35,5 +35,10 @@ if ! "$VENV/bin/python" -c "import torchcodec.decoders" >/dev/null 2>&1; then
     "and skip the torchcodec case; install FFmpeg (e.g. apt-get install ffmpeg) to run it"
 fi
 ruff check .
-# two workers (the machine's cores); PYTEST_WORKERS=0 runs in this process (see tests/conftest.py)
-python -m pytest -q -n "${PYTEST_WORKERS:-2}" --dist loadgroup "$@"
+# one torch thread per process: two workers each starting trainings with a thread per core oversubscribe
+# the cores (two copies of one training test at once on the 2-core CI machine: one thread took 0.63 and, in a
+# repeat, 0.94 of the time of torch's default)
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
+# two workers (the machine's cores); PYTEST_WORKERS=0 runs in this process (see tests/conftest.py);
+# the slowest tests are listed at the end, to see where the suite's time goes
+python -m pytest -q -n "${PYTEST_WORKERS:-2}" --dist loadgroup --durations=20 "$@"

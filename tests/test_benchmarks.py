@@ -109,6 +109,37 @@ def test_maze_quick(tmp_path):
         assert str(tmp_path / "work") not in (out / f).read_text() and "<work>" in (out / f).read_text(), f
 
 
+def test_maze_quick_baselines_train_on_the_env_state_copy_and_take_their_own_settings(tmp_path, monkeypatch, capsys):
+    """--methods act,diffusion: LeRobot's ACT and Diffusion Policy on the same demonstrations with the
+    state's env-state copy, each in its own settings; the flows' options are refused for them."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    out, work = tmp_path / "out", tmp_path / "work"
+    run("maze.py", "--quick", "--methods", "act,diffusion", "--work", str(work), "--out", str(out), timeout=900)
+    res = {c["label"]: c for c in json.loads((out / "maze_eval.json").read_text())["checkpoints"]}
+    assert {k: [(r["solver"], r["nfe_setting"]) for r in c["results"]] for k, c in res.items()} == {
+        "act": [("act", 1)], "diffusion": [("ddim", 10), ("ddpm", 100)]}
+    plain, copy = (pq.read_table(sorted((work / d / "data").rglob("*.parquet"))[0]).to_pandas()
+                   for d in ("demos", "demos_envstate"))  # fmt: skip
+    assert "observation.environment_state" not in plain
+    state = np.stack(copy["observation.state"])
+    assert np.array_equal(np.stack(copy["observation.environment_state"]), state)
+    assert np.array_equal(np.stack(plain["observation.state"]), state)  # the same episodes
+    # the refusals come from the argument parser, before any work: checked in this process (no start-up cost)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import maze
+
+    for bad, said in ((["--methods", "act", "--objective", "shortcut"], "flows' options"),
+                      (["--methods", "diffusion", "--grid", "euler:1"], "--grid sets the flows'"),
+                      (["--methods", "act", "--feature-names", "robot"], "observes no env state"),
+                      (["--methods", "bogus"], "unknown ['bogus']")):  # fmt: skip
+        monkeypatch.setattr(sys, "argv", ["maze.py", "--quick", "--work", str(work), "--out", str(out), *bad])
+        with pytest.raises(SystemExit) as exit_:
+            maze.main()
+        assert exit_.value.code != 0 and said in capsys.readouterr().err
+
+
 def test_import_time_quick(tmp_path):
     run("import_time.py", "--quick", "--out", str(tmp_path))
     rows = {r["variant"]: r for r in json.loads((tmp_path / "import_time.json").read_text())}
@@ -292,3 +323,9 @@ def test_act_size_quick_counts_flops_side_by_side():
     assert set(flops) == {"cot U-Net (64, 128, 256)", "ACT 64/256, 2+2 layers", "ACT 64/256, 1+1 layers"}
     assert flops["ACT 64/256, 1+1 layers"] < flops["ACT 64/256, 2+2 layers"]  # fewer layers, fewer FLOPs
     assert flops["cot U-Net (64, 128, 256)"] > 1
+    # a longer ACT chunk costs ACT more and leaves the U-Net's horizon alone
+    _, out = run("act_size.py", "--quick", "--act-chunk", "100", timeout=600)
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    long = {r[0].lstrip("| "): float(r[2]) for r in rows}
+    assert long["cot U-Net (64, 128, 256)"] == flops["cot U-Net (64, 128, 256)"]
+    assert long["ACT 64/256, 1+1 layers, chunk 100"] > 3 * flops["ACT 64/256, 1+1 layers"]

@@ -243,24 +243,29 @@ def test_lerobot_train_then_lerobot_eval_on_cup(tiny_demos, tmp_path):
 @pytest.mark.slow
 def test_cup_benchmark_quick_table_and_paired_difference(tiny_demos, tmp_path):
     """benchmarks/cup.py --quick: the paper's protocol (every setting on the same env seeds, twice) for the
-    flows and Diffusion Policy, and COT - CFM paired by seed from the runs it recorded."""
+    flows, Diffusion Policy and ACT, and COT - CFM paired by seed from the runs it recorded."""
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, str(root / "benchmarks" / "cup.py"), "--quick", "--work", str(tmp_path / "work"),
-           "--demos", str(tiny_demos), "--jobs", "independent:s1,cot:s1,diffusion:s1",
+           "--demos", str(tiny_demos), "--jobs", "independent:s1,cot:s1,diffusion:s1,act:s1",
            "--out", str(tmp_path / "out")]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=root)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     runs = {r["name"]: r for r in json.loads((tmp_path / "out" / "runs.json").read_text())["runs"]}
-    assert set(runs) == {"independent_s1", "cot_s1", "diffusion_s1"}
+    assert set(runs) == {"independent_s1", "cot_s1", "diffusion_s1", "act_s1"}
     settings = {n: [(x["solver"], x["nfe_setting"]) for x in r["sweep"]["results"]] for n, r in runs.items()}
     assert settings["cot_s1"] == settings["independent_s1"] == [("euler", 1), ("euler", 2), ("midpoint", 2), ("euler", 4)]
     assert settings["diffusion_s1"] == [("ddim", 4), ("ddim", 20), ("ddpm", 100)]
-    for r in runs.values():
+    assert settings["act_s1"] == [("act", 1)] and "objective" not in runs["act_s1"]
+    assert json.loads((Path(runs["act_s1"]["sweep"]["path"].replace("<work>", str(tmp_path / "work"))) / "config.json")
+                      .read_text())["type"] == "act"  # fmt: skip
+    for name, r in runs.items():
         assert r["sweep"]["start_seed"] == 10_000 and r["sweep"]["env"] == "cup"
-        assert all(x["n_episodes"] == 4 and x["noise_seeds"] == 2 for x in r["sweep"]["results"])
+        noise = 1 if name == "act_s1" else 2  # ACT samples no noise: one pass over the env seeds
+        assert all(x["n_episodes"] == 2 * noise and x.get("noise_seeds", 1) == noise for x in r["sweep"]["results"])
     table = (tmp_path / "out" / "table.md").read_text()
+    assert [line.split(" | ")[3] for line in table.splitlines() if line.startswith("| ACT | ")] == ["act 1"]
     paired = [line for line in table.splitlines() if line.startswith("| flow | ")]
     assert len(paired) == 4
     for line in paired:
@@ -292,6 +297,7 @@ def test_each_budget_run_is_evaluated_at_its_own_objectives_setting():
     assert cup.budget_grid("independent", ["--seed=1000"]) == "midpoint:2"
     assert cup.budget_grid("cot", ["--policy.objective=flow"]) == "midpoint:2"
     assert cup.budget_grid("diffusion", ["--seed=1000"]) == "ddim:20"
+    assert cup.budget_grid("act", ["--seed=1000"]) == "act:1"
     for objective in ("shortcut", "meanflow"):
         assert cup.budget_grid("independent", ["--seed=1", f"--policy.objective={objective}"]) == "euler:1"
 

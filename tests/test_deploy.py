@@ -293,7 +293,10 @@ def serve_robot_client(tmp: Path, env: dict, ckpt: Path, log_name: str) -> None:
             client.kill()
         server.send_signal(signal.SIGINT)
         server_out = server.communicate(timeout=60)[0]
-    actions, summary = robot_log(log)  # the summary is written when the client disconnects the robot
+    try:
+        actions, summary = robot_log(log)  # the summary is written when the client disconnects the robot
+    except AssertionError as e:  # say what the client printed (and where it hung, if it did)
+        raise AssertionError(f"{e}\nclient:\n{client_out[-3000:]}\nstacks:\n{client_stacks}") from None
     if client_stacks is None:
         assert "Client stopped" in client_out, client_out[-3000:]
     else:

@@ -352,18 +352,23 @@ def test_success_is_within_0_45_m_of_the_goal_and_the_state_is_x_y_vx_vy():
         env.close()
 
 
-def test_environment_state_is_a_copy_of_the_state_under_lerobots_env_key():
+@pytest.mark.parametrize("env_type", ["maze2d", "pointmaze"])
+def test_environment_state_is_a_copy_of_the_state_under_lerobots_env_key(env_type):
     from lerobot.configs.types import FeatureType
     from lerobot.envs.factory import make_env_config
     from lerobot.utils.constants import OBS_ENV_STATE
 
     from lerobot_cot.envs.maze2d.env import Maze2dEnv
+    from lerobot_cot.envs.pointmaze.env import PointMazeRoutesEnv
 
-    plain, copy = make_env_config("maze2d"), make_env_config("maze2d", environment_state=True)
+    def make(**kw):
+        return Maze2dEnv("medium", render_mode=None, **kw) if env_type == "maze2d" else PointMazeRoutesEnv(render_mode=None, **kw)
+
+    plain, copy = make_env_config(env_type), make_env_config(env_type, environment_state=True)
     assert "environment_state" not in plain.features and "environment_state" not in plain.features_map
     assert copy.features["environment_state"].type is FeatureType.ENV and copy.features["environment_state"].shape == (4,)
     assert copy.features_map["environment_state"] == OBS_ENV_STATE and copy.gym_kwargs["environment_state"] is True
-    env = Maze2dEnv("medium", render_mode=None, environment_state=True)
+    env = make(environment_state=True)
     try:
         obs, _ = env.reset(seed=1)
         assert set(obs) == set(env.observation_space.spaces) == {"agent_pos", "environment_state"}
@@ -374,7 +379,7 @@ def test_environment_state_is_a_copy_of_the_state_under_lerobots_env_key():
             obs, *_ = env.step(np.array([0.5, -0.5]))
     finally:
         env.close()
-    assert set(Maze2dEnv("medium", render_mode=None).reset(seed=1)[0]) == {"agent_pos"}
+    assert set(make().reset(seed=1)[0]) == {"agent_pos"}
 
 
 @pytest.mark.slow

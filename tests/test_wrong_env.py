@@ -82,7 +82,8 @@ def test_maze_eval_of_a_pusht_checkpoint(tmp_path):
         [str(BIN / "lerobot-cot-maze-eval"), str(ckpt), f"--out={tmp_path / 'maze'}", "--rollouts=1"],
         tmp_path, "observation.state: the checkpoint expects (2,), env 'pointmaze' gives (4,)",
     )  # fmt: skip
-    assert "missing from env 'pointmaze': observation.environment_state" in err
+    # maze-eval asks the env for the env-state copy the checkpoint reads, so the shapes are named
+    assert "observation.environment_state: the checkpoint expects (16,), env 'pointmaze' gives (4,)" in err
 
 
 def test_the_message_names_shapes_missing_and_extra_features():

@@ -159,7 +159,7 @@ def evaluate_checkpoint(
     if env_type not in ENV_TYPES:
         raise ValueError(f"--env must be one of {list(ENV_TYPES)}, got {env_type!r}")
     env_overrides = dict(env_overrides or {})
-    if env_type == "maze2d" and OBS_ENV_STATE in (cfg.input_features or {}):
+    if OBS_ENV_STATE in (cfg.input_features or {}):
         env_overrides["environment_state"] = True  # the copy of the state that ACT / DP were trained on
     env_cfg = checked_env_config(cfg, make_env_config(env_type, **env_overrides), path)
     routes = maze2d_routes(env_cfg) if env_type == "maze2d" else None

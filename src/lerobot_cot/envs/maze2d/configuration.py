@@ -9,9 +9,8 @@ first read, and MuJoCo loads only when an env is built.
 
 from dataclasses import dataclass, field
 
-from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.configs.types import PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_cot.envs.maze2d.maps import (
     EPISODE_LENGTH,
@@ -22,7 +21,11 @@ from lerobot_cot.envs.maze2d.maps import (
     check_cells,
     register_gym_id,
 )
-from lerobot_cot.envs.pointmaze.configuration import point_mass_features, point_mass_features_map
+from lerobot_cot.envs.pointmaze.configuration import (
+    add_environment_state,
+    point_mass_features,
+    point_mass_features_map,
+)
 
 
 @EnvConfig.register_subclass("maze2d")
@@ -58,8 +61,7 @@ class Maze2dEnvConfig(EnvConfig):
 
     def __post_init__(self) -> None:
         if self.environment_state:
-            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(4,))
-            self.features_map["environment_state"] = OBS_ENV_STATE
+            add_environment_state(self.features, self.features_map)
         if self.maze not in MAZES:
             raise ValueError(f"env.maze must be one of {sorted(MAZES)}, got {self.maze!r}")
         if self.task != "Maze2d-v0":

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_cot.envs.pointmaze.layouts import LAYOUTS, NAMESPACE, register_gym_ids
 
@@ -29,6 +29,12 @@ def point_mass_features() -> dict[str, PolicyFeature]:
 def point_mass_features_map() -> dict[str, str]:
     """How the point mass's env features map to the policy's."""
     return {ACTION: ACTION, "agent_pos": OBS_STATE}
+
+
+def add_environment_state(features: dict[str, PolicyFeature], features_map: dict[str, str]) -> None:
+    """Add the state's copy under LeRobot's env-state key (``environment_state=True`` of both mazes)."""
+    features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(4,))
+    features_map["environment_state"] = OBS_ENV_STATE
 
 
 @EnvConfig.register_subclass("pointmaze")
@@ -51,10 +57,16 @@ class PointMazeEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     # Pixels per maze cell in rendered frames (videos of lerobot-eval).
     cell_pixels: int = 32
+    # Also observe the state as observation.environment_state (a copy): LeRobot's ACT and Diffusion
+    # Policy refuse inputs with neither an image nor an environment state. Their demonstrations need it
+    # too (lerobot-cot-maze-demos --environment-state).
+    environment_state: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=point_mass_features)
     features_map: dict[str, str] = field(default_factory=point_mass_features_map)
 
     def __post_init__(self) -> None:
+        if self.environment_state:
+            add_environment_state(self.features, self.features_map)
         if self.task not in MAZE_LAYOUTS:
             raise ValueError(f"env.task must be one of {list(MAZE_LAYOUTS)}, got {self.task!r}")
         if self.episode_length < 1:
@@ -80,4 +92,5 @@ class PointMazeEnvConfig(EnvConfig):
             "start_noise": self.start_noise,
             "cell_pixels": self.cell_pixels,
             "max_episode_steps": self.episode_length,
+            "environment_state": self.environment_state,
         }

@@ -138,11 +138,14 @@ def generate(
     max_steps: int = 400,
     max_redraws: int = 100,
     feature_names: str = "env",
+    environment_state: bool = False,
 ) -> tuple[Any, list[dict]]:
     """Write ``num_episodes`` successful demonstrations to ``out_dir``; return (dataset, episode summaries).
 
     ``feature_names="robot"`` names the features as the simulated robot ``cot_sim_pointmaze`` does, so a
     policy trained on them runs on it through ``lerobot-rollout``; the values are the same.
+    ``environment_state`` also writes the state as ``observation.environment_state`` (a copy, as
+    ``--env.environment_state=true`` observes it), for LeRobot's ACT and Diffusion Policy.
     """
     import datasets
     from lerobot.datasets import LeRobotDataset
@@ -153,7 +156,9 @@ def generate(
     out_dir = Path(out_dir)
     if out_dir.exists():
         raise FileExistsError(f"{out_dir} exists; the generator writes a new dataset folder")
-    features = maze_features(feature_names)  # refuse bad names before writing anything
+    if environment_state and feature_names != "env":
+        raise ValueError("--environment-state takes the env's feature names; the sim robot observes no env state")
+    features = maze_features(feature_names, environment_state)  # refuse bad names before writing anything
     params = params or ExpertParams()
     datasets.disable_progress_bars()  # one bar per episode from save_episode otherwise
     rng = np.random.default_rng(seed)
@@ -208,6 +213,10 @@ def run(argv: list[str] | None = None) -> None:
         help="'robot': name the features as --robot.type=cot_sim_pointmaze does (for lerobot-rollout)",
     )
     p.add_argument(
+        "--environment-state", action="store_true",
+        help="also write the state as observation.environment_state (for LeRobot's ACT and Diffusion Policy)",
+    )  # fmt: skip
+    p.add_argument(
         "--plot", action="store_true", help="also draw the demonstrated paths to OUT_DIR/demos.png"
     )
     a = p.parse_args(argv)
@@ -216,8 +225,9 @@ def run(argv: list[str] | None = None) -> None:
         value_noise=a.value_noise, waypoint_jitter=a.waypoint_jitter, action_noise=a.action_noise
     )
     ds, summaries = generate(
-        a.out_dir, a.episodes, a.seed, a.layout, a.repo_id, params, feature_names=a.feature_names
-    )
+        a.out_dir, a.episodes, a.seed, a.layout, a.repo_id, params, feature_names=a.feature_names,
+        environment_state=a.environment_state,
+    )  # fmt: skip
     routes = {tuple(map(tuple, s["path"])) for s in summaries}
     print(
         f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames, {len(routes)} distinct grid "

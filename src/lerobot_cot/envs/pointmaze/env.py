@@ -209,11 +209,12 @@ class PointMazeRoutesEnv(MarkedMazeEnv):
         render_mode: str | None = "rgb_array",
         start_noise: float = 0.0,
         cell_pixels: int = 32,
+        environment_state: bool = False,
     ) -> None:
         if layout not in LAYOUTS:
             raise ValueError(f"unknown maze layout {layout!r}; known: {sorted(LAYOUTS)}")
         self.layout = layout
-        super().__init__(LAYOUTS[layout], render_mode, start_noise, cell_pixels)
+        super().__init__(LAYOUTS[layout], render_mode, start_noise, cell_pixels, environment_state)
 
 
 def cell_center_xy(maze_map: list[list[int | str]], cell: tuple[int, int]) -> np.ndarray:
