@@ -30,6 +30,8 @@ import argparse
 import json
 import math
 import sys
+import threading
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -46,10 +48,18 @@ from common import (
 )
 from pusht_cpu import _run
 
+from lerobot_cot.envs.maze2d.routes import MIXED, NONE, route_entropy
+
 # method -> lerobot-train arguments; OT-CFM is COT's K = 1 limit, run as minibatch OT; ACT and Diffusion
 # Policy are LeRobot's, from their own configs (BASELINES) with maze_eval's grids for them
 METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.coupling=cot"],
-           "ot": ["--policy.coupling=ot"], "act": [], "diffusion": []}  # fmt: skip
+           "ot": ["--policy.coupling=ot"], "act": [], "diffusion": [],
+           # [distill]'s best Push-T student: the one-step regression onto the CFM run of its own seed, whose
+           # euler 5 (the grid's many-step setting, the one that keeps both routes) makes the pairs
+           "student": ["--policy.coupling=teacher", "--policy.time_sampling=zero", "--policy.teacher_solver=euler",
+                       "--policy.teacher_num_inference_steps=5", "--policy.solver=euler", "--policy.num_inference_steps=1",
+                       "--policy.scheduler_warmup_steps=500"]}  # fmt: skip
+STUDENT_GRID = "euler:1"  # the regression trains the velocity at t = 0 only: the one euler step
 BASELINES = {"act": "maze2d_act.json", "diffusion": "maze2d_diffusion.json"}
 QUICK = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, "--batch_size=8", "--policy.scheduler_warmup_steps=0"]}
 WON = "successful_route_counts"  # maze_eval's route histogram over the successful rollouts only
@@ -169,6 +179,7 @@ def recorded_runs(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
     for e in runs.values():
         for r in e["results"]:
             recount(r)
+            split_successful(r)
     return runs
 
 
@@ -187,6 +198,30 @@ def recount(result: dict) -> None:
     result[RECOUNT] = "+1: recorded when the evaluation counted one step short"
 
 
+DERIVED = "successful_route_counts_from"
+
+
+def split_successful(result: dict) -> None:
+    """The successful rollouts' route histogram of an evaluation recorded before maze-eval wrote it, from
+    its per-rollout ``successes`` and ``route_labels`` (what maze-eval computes it from). Left out when the
+    labels do not give the recorded histogram back, so a label order other than maze-eval's writes nothing."""
+    if WON in result or not {"successes", "route_labels"} <= result.keys():
+        return
+    names = list(result["route_counts"])  # maze-eval's order: each route by index, then mixed, then none
+    routes = [k for k in names if k not in ("mixed", "none")]
+
+    def name(label: int) -> str:
+        return routes[label] if label >= 0 else {MIXED: "mixed", NONE: "none"}[label]
+
+    labels, successes = result["route_labels"], result["successes"]
+    if len(labels) != len(successes) or {k: 0 for k in names} | Counter(map(name, labels)) != result["route_counts"]:
+        return
+    kept = [x for x, ok in zip(labels, successes, strict=True) if ok]
+    result[WON] = {k: 0 for k in names} | Counter(map(name, kept))
+    result["successful_route_entropy_bits"] = route_entropy(kept, len(routes))
+    result[DERIVED] = "the recorded successes and route labels"
+
+
 def _hist(counts: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in counts.items() if v)
 
@@ -198,6 +233,8 @@ def main() -> None:
     p.add_argument("--methods", default="independent,cot,ot")
     p.add_argument("--seeds", default="1000,2000,3000", help="training seeds")
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the config's)")
+    p.add_argument("--student-steps", type=int, default=1000,
+                   help="training steps of --methods student (its teacher trains --steps; default: the Push-T budget)")  # fmt: skip
     p.add_argument("--episodes", type=int, default=100, help="demonstrations")
     p.add_argument("--rollouts", type=int, default=100, help="rollouts per (checkpoint, setting)")
     p.add_argument("--grid", default="euler:1,euler:2,euler:5")
@@ -214,11 +251,15 @@ def main() -> None:
     if unknown := [m for m in methods if m not in METHODS]:
         p.error(f"--methods: unknown {unknown}; choose from {list(METHODS)}")
     seeds = [int(s) for s in a.seeds.split(",") if s]
+    if a.student_steps < 1:
+        p.error("--student-steps must be a positive number of steps")
     if a.objective != "flow" and (named := [m for m in methods if m in BASELINES]):
         p.error(f"--objective {a.objective} is a cot objective; {named} train their own")
+    if a.objective != "flow" and "student" in methods:
+        p.error(f"--methods student: the one-step regression is a flow student; --objective {a.objective} has none")
     extra, eval_extra = [], []
     if a.quick:
-        a.episodes, a.rollouts, a.steps = 4, 2, 3
+        a.episodes, a.rollouts, a.steps, a.student_steps = 4, 2, 3, 3
         extra = [*as_cli_args(TINY_NET), "--batch_size=8", "--policy.num_clusters=2", "--policy.scheduler_warmup_steps=0"]
         eval_extra = ["--episode-length=40"]
     if a.objective != "flow":
@@ -245,9 +286,17 @@ def main() -> None:
     suffix = "" if a.objective == "flow" else f"_{a.objective}"
     steps = a.steps or json.loads((ROOT / "configs" / "maze2d_cot.json").read_text())["steps"]
 
+    teacher_lock = threading.Lock()  # a student trains its teacher first; two jobs must not train it twice
+
     def train(job: tuple[str, int]) -> Path:
         method, seed = job
-        out = a.work / "train" / f"{place}_{method}{suffix}_s{seed}_{steps}"
+        own_steps, teacher = steps, []
+        if method == "student":
+            with teacher_lock:
+                teacher = [f"--policy.teacher_path={train(('independent', seed))}"]
+            own_steps = a.student_steps
+        name = f"{place}_{method}{suffix}_s{seed}_{own_steps}" + (f"_teacher{steps}" if teacher else "")
+        out = a.work / "train" / name
         ckpt = out / "checkpoints" / "last" / "pretrained_model"
         baseline = method in BASELINES
         if not ckpt.is_dir():
@@ -257,18 +306,21 @@ def main() -> None:
             own = (QUICK[method] if a.quick else []) if baseline else extra
             _run([sys.executable, "-m", "lerobot_cot.data.fast_data", f"--config_path={config}",
                   f"--dataset.repo_id=local/maze2d_{place}{'_envstate' if baseline else ''}", f"--dataset.root={folders[baseline]}",
-                  f"--output_dir={out}", f"--steps={steps}", f"--save_freq={steps}", f"--seed={seed}", f"--job_name=maze2d_{method}",
-                  *env_args, *METHODS[method], *own], a.work / "logs" / f"train_{out.name}.log", a.threads)  # fmt: skip
+                  f"--output_dir={out}", f"--steps={own_steps}", f"--save_freq={own_steps}", f"--seed={seed}", f"--job_name=maze2d_{method}",
+                  *env_args, *METHODS[method], *teacher, *own], a.work / "logs" / f"train_{out.name}.log", a.threads)  # fmt: skip
         return ckpt
 
     def evaluate(job: tuple[str, int], ckpt: Path) -> dict:
         out = a.work / "eval" / f"{ckpt.parents[2].name}_e{a.eval_seed}_{a.rollouts}{'_spread' if a.spread_starts else ''}"
         if not (out / "maze_eval.json").is_file():
             _run([sys.executable, "-m", "lerobot_cot.eval.maze_eval", str(ckpt), f"--out={out}", f"--labels={job[0]}_s{job[1]}",
-                  *([] if job[0] in BASELINES else [f"--grid={a.grid}"]), f"--rollouts={a.rollouts}", f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}",
+                  *([] if job[0] in BASELINES else [f"--grid={STUDENT_GRID if job[0] == 'student' else a.grid}"]), f"--rollouts={a.rollouts}", f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}",
                   "--env=maze2d", f"--maze={a.maze}", *([f"--start-cell={a.start_cell}"] if a.start_cell else []),
                   f"--demos={demos}", *(["--spread-starts"] if a.spread_starts else []), *eval_extra], a.work / "logs" / f"eval_{out.name}.log", a.threads)  # fmt: skip
-        return json.loads((out / "maze_eval.json").read_text())["checkpoints"][0]
+        result = json.loads((out / "maze_eval.json").read_text())["checkpoints"][0]
+        if job[0] == "student":  # the table's steps are the teacher's
+            result["student_steps"] = a.student_steps
+        return result
 
     settings = {"maze": a.maze, "start_cell": a.start_cell, "steps": steps, "objective": a.objective,
                 "episodes": a.episodes, "rollouts": a.rollouts, "grid": a.grid, "eval_seed": a.eval_seed}  # fmt: skip
@@ -292,6 +344,9 @@ def main() -> None:
     header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}, objective {a.objective}, {steps} steps, "
               f"{a.rollouts} rollouts per setting from env seed {a.eval_seed}{' + i (spread starts)' if a.spread_starts else ''}; "
               "mean ± s.e. over training seeds\n\n")  # fmt: skip
+    if students := sorted({e["student_steps"] for (m, _), e in evals.items() if m == "student"}):
+        header += (f"student: the one-step regression onto its seed's CFM run at euler 5, "
+                   f"{' / '.join(map(str, students))} steps from its weights\n\n")  # fmt: skip
     (a.out / "maze2d.md").write_text(header + table)
     command = hide_work("python benchmarks/maze2d.py " + " ".join(sys.argv[1:]), a.work)
     write_json(a.out / "maze2d.json", {"command": command, **settings, "demonstrations": {k: demo_meta[k] for k in ("route_counts", "route_entropy_bits")},

@@ -239,6 +239,17 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
         ("act", "act 1 − CFM euler 1", [1]), ("diffusion", "ddim 10 − CFM euler 1", [1]),
         ("diffusion", "ddpm 100 − CFM euler 1", [1]),
     ]
+    # [distill]'s one-step student on a new machine: it trains its seed's CFM teacher first (recorded in the
+    # table, but its checkpoint is not in this work folder), then regresses onto that teacher's euler 5
+    run(*args(seeds="2", work="w3"), "--methods", "student", timeout=900)
+    report = json.loads((tmp_path / "out" / "maze2d.json").read_text())
+    student = report["runs"]["student_s2"]
+    assert student["student_steps"] == 3 and [(r["solver"], r["nfe_per_chunk"]) for r in student["results"]] == [("euler", 1.0)]
+    config = json.loads((tmp_path / "w3" / "train" / "medium_default_student_s2_3_teacher3" / "checkpoints" / "last"
+                         / "pretrained_model" / "config.json").read_text())  # fmt: skip
+    teacher = tmp_path / "w3" / "train" / "medium_default_independent_s2_3" / "checkpoints" / "last" / "pretrained_model"
+    assert (config["coupling"], config["teacher_path"], config["teacher_num_inference_steps"]) == ("teacher", str(teacher), 5)
+    assert ("student", "euler 1", [2]) in [(p["method"], p["setting"], p["seeds"]) for p in report["minus_independent"]]
 
 
 def test_maze_seeds_means_over_training_seeds_and_pairs_cot_with_cfm(tmp_path):

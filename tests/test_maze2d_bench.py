@@ -111,3 +111,26 @@ def test_recorded_runs_from_before_the_step_fix_count_one_more_step_once(tmp_pat
     # written again (as the benchmark does) and read back: not corrected a second time
     path.write_text(json.dumps({**settings, "runs": {f"{m}_s{s}": e for (m, s), e in runs.items()}}))
     assert maze2d.recorded_runs(path, settings)[("independent", 1)]["results"][0]["steps_to_goal"] == 400
+
+
+def test_runs_recorded_before_the_column_get_their_successful_split_from_their_labels(tmp_path):
+    import json
+
+    # 4 via A (0), 3 via B (1), 1 mixed (-2), 2 none (-1); successes: A, A, B, mixed
+    labels = [0, 0, 0, 0, 1, 1, 1, -2, -1, -1]
+    successes = [True, True, False, False, True, False, False, True, False, False]
+    old = _run(0.4, 300, 4, 3)
+    old["results"][0].update(route_labels=labels, successes=successes,
+                             route_counts={"via A": 4, "via B": 3, "mixed": 1, "none": 2})  # fmt: skip
+    settings = {"maze": "medium", "steps": 4000}
+    path = tmp_path / "maze2d.json"
+    path.write_text(json.dumps({**settings, "runs": {"independent_s1": old}}))
+    result = maze2d.recorded_runs(path, settings)[("independent", 1)]["results"][0]
+    assert result[maze2d.WON] == {"via A": 2, "via B": 1, "mixed": 1, "none": 0}
+    assert math.isclose(result["successful_route_entropy_bits"], 0.9182958340544896)  # 2 : 1
+    rows, table = maze2d.summarise({("independent", 1): {"results": [result]}}, DEMOS)
+    assert "| via A 0.50, via B 0.25, mixed 0.25, none 0.00 |" in table  # of the 4 that succeeded
+    # labels that do not give the recorded histogram back (another label order): no split is made up
+    wrong = {**old["results"][0], "route_labels": [1, 1, 1, 1, 0, 0, 0, -2, -1, -1]}
+    maze2d.split_successful(wrong)
+    assert maze2d.WON not in wrong
