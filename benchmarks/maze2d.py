@@ -50,14 +50,15 @@ from pusht_cpu import _run
 
 from lerobot_cot.envs.maze2d.routes import MIXED, NONE, route_entropy
 
+TEACHER_SETTING = ("euler", 5)  # the teacher's sampler for a student's pairs
 # method -> lerobot-train arguments; OT-CFM is COT's K = 1 limit, run as minibatch OT; ACT and Diffusion
 # Policy are LeRobot's, from their own configs (BASELINES) with maze_eval's grids for them
 METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.coupling=cot"],
            "ot": ["--policy.coupling=ot"], "act": [], "diffusion": [],
-           # [distill]'s best Push-T student: the one-step regression onto the CFM run of its own seed, whose
+           # the best one-step student on Push-T (results/distill): the regression onto the CFM run of its own seed, whose
            # euler 5 (the grid's many-step setting, the one that keeps both routes) makes the pairs
-           "student": ["--policy.coupling=teacher", "--policy.time_sampling=zero", "--policy.teacher_solver=euler",
-                       "--policy.teacher_num_inference_steps=5", "--policy.solver=euler", "--policy.num_inference_steps=1",
+           "student": ["--policy.coupling=teacher", "--policy.time_sampling=zero", f"--policy.teacher_solver={TEACHER_SETTING[0]}",
+                       f"--policy.teacher_num_inference_steps={TEACHER_SETTING[1]}", "--policy.solver=euler", "--policy.num_inference_steps=1",
                        "--policy.scheduler_warmup_steps=500"]}  # fmt: skip
 STUDENT_GRID = "euler:1"  # the regression trains the velocity at t = 0 only: the one euler step
 BASELINES = {"act": "maze2d_act.json", "diffusion": "maze2d_diffusion.json"}
@@ -130,14 +131,19 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
         seeds = sorted(s for m, s in evals if m == method and s in base)
         if not seeds:
             continue
-        # a flow against CFM at the same setting; ACT / DP (their own settings) each against CFM's first
+        # a flow against CFM at the same setting; ACT / DP (their own settings) each against CFM's first; the
+        # student against CFM's one step and against its teacher's setting, whose endpoints it was taught
         own = evals[(method, seeds[0])]["results"]
-        for i, first in enumerate(own):
-            j = 0 if method in BASELINES else i
+        cfm = [(r["solver"], r["nfe_setting"]) for r in base[seeds[0]]["results"]]
+        against_of = [(i, 0 if method in BASELINES else i) for i in range(len(own))]
+        if method == "student" and TEACHER_SETTING in cfm:
+            against_of.append((0, cfm.index(TEACHER_SETTING)))
+        for i, j in against_of:
+            first = own[i]
             pairs = [(evals[(method, s)]["results"][i], base[s]["results"][j]) for s in seeds]
             against = base[seeds[0]]["results"][j]
             setting = f"{first['solver']} {first['nfe_setting']}"
-            if method in BASELINES:
+            if method in BASELINES or j != i:
                 setting += f" − CFM {against['solver']} {against['nfe_setting']}"
             row = {"method": method, "baseline": "independent", "setting": setting, "seeds": seeds}
             for _, key, _ in METRICS:

@@ -239,7 +239,7 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
         ("act", "act 1 − CFM euler 1", [1]), ("diffusion", "ddim 10 − CFM euler 1", [1]),
         ("diffusion", "ddpm 100 − CFM euler 1", [1]),
     ]
-    # [distill]'s one-step student on a new machine: it trains its seed's CFM teacher first (recorded in the
+    # the one-step student on a new machine: it trains its seed's CFM teacher first (recorded in the
     # table, but its checkpoint is not in this work folder), then regresses onto that teacher's euler 5
     run(*args(seeds="2", work="w3"), "--methods", "student", timeout=900)
     report = json.loads((tmp_path / "out" / "maze2d.json").read_text())

@@ -60,6 +60,20 @@ def test_act_and_diffusion_are_paired_with_cfms_first_setting_by_seed():
     assert "| act | act 1 − CFM euler 1 | 1 | -0.50 |" in table
 
 
+def test_a_student_is_paired_with_cfms_one_step_and_with_its_teachers_setting():
+    def cfm(success1, success5):
+        one, five = _run(success1, 400, 5, 5)["results"][0], _run(success5, 400, 8, 2)["results"][0]
+        return {"results": [one, {**five, "nfe_setting": 5}]}
+
+    evals = {("independent", 1): cfm(0.7, 0.9), ("independent", 2): cfm(0.8, 1.0),
+             ("student", 1): _run(0.85, 380, 8, 2), ("student", 2): _run(0.95, 380, 7, 3)}  # fmt: skip
+    rows, table = maze2d.paired(evals, DEMOS)
+    assert [(r["setting"], r["seeds"]) for r in rows] == [("euler 1", [1, 2]), ("euler 1 − CFM euler 5", [1, 2])]
+    assert math.isclose(rows[0]["success_rate"], 0.15) and math.isclose(rows[1]["success_rate"], -0.05)
+    assert math.isclose(rows[1]["route_shares"]["via B"][0], 0.05)  # 0.2 − 0.2 and 0.3 − 0.2
+    assert "| student | euler 1 − CFM euler 5 | 2 | -0.05 ± 0.00 |" in table
+
+
 def test_no_paired_block_without_cfm_runs():
     assert maze2d.paired({("cot", 1): _run(1.0, 300, 5, 5)}, DEMOS) == ([], "")
 
