@@ -216,14 +216,15 @@ def split_successful(result: dict) -> None:
     names = list(result["route_counts"])  # maze-eval's order: each route by index, then mixed, then none
     routes = [k for k in names if k not in ("mixed", "none")]
 
-    def name(label: int) -> str:
-        return routes[label] if label >= 0 else {MIXED: "mixed", NONE: "none"}[label]
+    def histogram(labels: list[int]) -> dict[str, int]:  # as routes.route_counts, without the RouteSet
+        named = Counter(routes[x] if x >= 0 else {MIXED: "mixed", NONE: "none"}[x] for x in labels)
+        return {k: named[k] for k in names}
 
     labels, successes = result["route_labels"], result["successes"]
-    if len(labels) != len(successes) or {k: 0 for k in names} | Counter(map(name, labels)) != result["route_counts"]:
+    if len(labels) != len(successes) or histogram(labels) != result["route_counts"]:
         return
     kept = [x for x, ok in zip(labels, successes, strict=True) if ok]
-    result[WON] = {k: 0 for k in names} | Counter(map(name, kept))
+    result[WON] = histogram(kept)
     result["successful_route_entropy_bits"] = route_entropy(kept, len(routes))
     result[DERIVED] = "the recorded successes and route labels"
 
