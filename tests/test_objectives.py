@@ -443,3 +443,36 @@ def test_meanflow_interval_draws():
     assert (r <= t).all() and abs(float((t - r).mean()) - 1 / 3) < 0.03  # E|U1 - U2| = 1/3
     with pytest.raises(ValueError, match="meanflow_whole_fraction"):
         sample_interval(8, "cpu", equal_fraction=0.75, whole_fraction=0.5)
+
+
+@pytest.mark.parametrize("objective", ["shortcut", "meanflow"])
+def test_zero_time_sampling_regresses_the_one_step_of_a_step_size_network(objective):
+    """``time_sampling="zero"`` with a step-size objective trains ``f(x0, 0, 1)`` onto ``x1 - x0`` (the
+    whole interval's average velocity of deterministic pairs) and nothing else: no JVP, no bootstrap."""
+    torch.manual_seed(0)
+    w = torch.randn(3)
+    calls = []
+
+    def f(x, t, s):
+        calls.append((x, t, s))
+        return torch.tanh(x * w[0] + bcast_(t, x) * w[1] + bcast_(s, x) * w[2])
+
+    x0, x1 = torch.randn(6, 4, 2), torch.randn(6, 4, 2)
+    mask = torch.ones(6, 4, dtype=torch.bool)
+    mask[0, 2:] = False
+    out = objective_loss(objective, f, x0, x1, mask, time_sampling="zero")
+    assert len(calls) == 1  # one prediction; no target pass through the network
+    x, t, s = calls[0]
+    assert torch.equal(x, x0) and torch.equal(t, torch.zeros(6)) and torch.equal(s, torch.ones(6))
+    pred = f(x0, torch.zeros(6), torch.ones(6))
+    err = ((pred - (x1 - x0)) ** 2).mean(-1)
+    expected = torch.stack([err[0, :2].mean(), *err[1:].mean(1)])
+    torch.testing.assert_close(out.losses, expected)
+    # "uniform" is the objective's own loss, which draws other times
+    calls.clear()
+    objective_loss(objective, f, x0, x1, mask, time_sampling="uniform")
+    assert any(not torch.equal(c[1], torch.zeros(6)) for c in calls)
+
+
+def bcast_(v, like):
+    return v.reshape(-1, *([1] * (like.ndim - 1)))

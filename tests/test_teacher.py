@@ -14,7 +14,7 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from helpers import BIN, SMALL_ARGS, offline_env, random_batch, run, tiny_config
 from lerobot_cot.core.teacher import teacher_endpoints
-from lerobot_cot.policy.modeling_cot import CotPolicy
+from lerobot_cot.policy.modeling_cot import CotPolicy, network_fn
 
 TRAINING = SimpleNamespace()  # stands in for lerobot-train's dataset_meta: "a fresh training run"
 
@@ -95,6 +95,31 @@ def test_the_loss_is_on_the_teachers_pairs_and_zero_time_regresses_onto_the_endp
     torch.testing.assert_close(losses, ((v - (x1 - x0)) ** 2).flatten(1).mean(1))
     on_data = ((v - (batch["action"] - x0)) ** 2).flatten(1).mean(1)
     assert not torch.allclose(losses, on_data)
+
+
+def test_a_meanflow_student_regresses_its_one_step_onto_its_meanflow_teachers_endpoint(tmp_path):
+    """A MeanFlow teacher teaches a MeanFlow student from its weights; with time_sampling="zero" the loss is
+    ||u(x0, 0, 1) - (T(x0) - x0)||^2, T the teacher's own euler-N rule (steps of 1/N)."""
+    torch.manual_seed(0)
+    teacher = CotPolicy(state_config(coupling="independent", objective="meanflow", solver="euler", num_inference_steps=2))
+    with torch.no_grad():
+        for p in teacher.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    teacher.save_pretrained(tmp_path / "mf")
+    s = student(tmp_path / "mf", objective="meanflow", time_sampling="zero", solver="euler", num_inference_steps=1)
+    tm = s.teacher().inference_model
+    for a, b in zip(s.model.parameters(), tm.parameters(), strict=True):  # from the teacher's weights
+        assert torch.equal(a, b)
+    batch = random_batch(s.config, batch_size=4, seed=4)
+    torch.manual_seed(7)
+    losses, _ = s(batch, reduction="none")
+    torch.manual_seed(7)
+    x0 = torch.randn_like(batch["action"])
+    x1 = teacher_endpoints(tm.sampling_velocity(tm.encode(batch)), x0, "euler", 2)[0]
+    u = network_fn(s.model, s.model.encode(batch))(x0, torch.zeros(4), torch.ones(4))
+    torch.testing.assert_close(losses, ((u - (x1 - x0)) ** 2).flatten(1).mean(1))
+    u_short = network_fn(s.model, s.model.encode(batch))(x0, torch.zeros(4), torch.full((4,), 0.5))
+    assert not torch.allclose(losses, ((u_short - (x1 - x0)) ** 2).flatten(1).mean(1))  # the one step's input
 
 
 def test_refusals_are_one_line(teacher_dir, tmp_path):

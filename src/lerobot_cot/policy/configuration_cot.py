@@ -80,7 +80,7 @@ FIELD_RANGES: dict[str, str] = {
     "scheduler_warmup_steps": "an integer >= 0",
     "adaflow_eta": "a finite float > 0",
     "objective": f"one of {list(OBJECTIVES)}",
-    "time_sampling": f"one of {list(TIME_SAMPLINGS)} (not 'uniform': objective='flow' only; 'zero': coupling='teacher' only)",
+    "time_sampling": f"one of {list(TIME_SAMPLINGS)} ('beta': objective='flow' only; 'zero': coupling='teacher' only)",
     "shortcut_finest_steps": "a power of two >= 2",
     "shortcut_bootstrap_fraction": "a float in [0, 1)",
     "shortcut_target": f"one of {list(SHORTCUT_TARGETS)} ('ema' needs use_ema=true)",
@@ -217,6 +217,8 @@ class CotConfig(PreTrainedConfig):
         time_sampling: Where ``objective=flow`` draws its flow times: ``uniform`` (U[0, 1)), ``beta``
             (``0.999 (1 - u)``, ``u ~ Beta(1.5, 1)``, pi0's and multi_task_dit's draw in our direction) or
             ``zero`` (t = 0: the direct one-step regression onto the teacher's endpoint; coupling='teacher').
+            ``shortcut`` and ``meanflow`` take ``uniform`` (their own draws) or ``zero``, the same
+            regression at their one step's inputs ``(t, s) = (0, 1)`` (core/objectives/regression.py).
         shortcut_finest_steps: M, the finest step ``1/M`` of a shortcut model (a power of two). Its
             ``euler`` sampling needs ``num_inference_steps`` a power of two <= M.
         shortcut_bootstrap_fraction: Share of each batch trained on the self-consistency target (the
@@ -451,7 +453,7 @@ class CotConfig(PreTrainedConfig):
                 "adaflow_eta": finite_pos(self.adaflow_eta),
                 "objective": self.objective in OBJECTIVES,
                 "time_sampling": self.time_sampling in TIME_SAMPLINGS
-                and (self.time_sampling == "uniform" or self.objective == "flow")
+                and (self.time_sampling != "beta" or self.objective == "flow")
                 and (self.time_sampling != "zero" or self.coupling == "teacher"),
                 "shortcut_finest_steps": pos_int(self.shortcut_finest_steps)
                 and self.shortcut_finest_steps >= 2

@@ -638,6 +638,8 @@ class CotPolicy(PreTrainedPolicy):
         cfg = self.config
         if cfg.objective == "flow":
             return {"time_sampling": cfg.time_sampling}
+        if cfg.time_sampling == "zero":  # the one-step regression of a step-size network (core/objectives/regression.py)
+            return {"time_sampling": "zero"}
         if cfg.objective == "meanflow":
             return {"equal_fraction": cfg.meanflow_equal_fraction, "time_mean": cfg.meanflow_time_mean,
                     "time_std": cfg.meanflow_time_std, "time_draw": cfg.meanflow_time_draw,

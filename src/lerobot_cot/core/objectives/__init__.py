@@ -2,7 +2,9 @@
 
 - ``flow`` (flow.py): plain flow matching, ``||v(x_t, t) - (x1 - x0)||^2``;
 - ``shortcut`` (shortcut.py): shortcut models, flow rows plus self-consistency rows over step sizes;
-- ``meanflow`` (meanflow.py): MeanFlow, the average velocity over an interval by its JVP identity.
+- ``meanflow`` (meanflow.py): MeanFlow, the average velocity over an interval by its JVP identity;
+- the one-step regression onto a teacher's endpoint (regression.py): ``time_sampling="zero"``, a time
+  draw of every objective (the flow network's t = 0, the step-size networks' ``(t, s) = (0, 1)``).
 
 Each takes the network as a callable ``f(x, t, s)`` and the coupled pairs ``(x0, x1)``, so every
 coupling trains every objective. :func:`sampling_step` says which second time input ``s`` a sampler
@@ -18,6 +20,7 @@ from torch import Tensor
 from .common import ObjectiveOutput, VelocityNet
 from .flow import TIME_SAMPLINGS, flow_loss
 from .meanflow import meanflow_loss
+from .regression import one_step_regression_loss
 from .shortcut import check_finest_steps, shortcut_loss
 
 OBJECTIVES = ("flow", "shortcut", "meanflow")
@@ -42,9 +45,13 @@ def objective_loss(
     **options: Any,
 ) -> ObjectiveOutput:
     """Per-sample losses of ``objective`` on the pairs ``(x0, x1)``; ``options`` are the objective's own
-    keyword arguments (``flow_loss``, ``shortcut_loss``, ``meanflow_loss``)."""
+    keyword arguments (``flow_loss``, ``shortcut_loss``, ``meanflow_loss``). ``time_sampling="zero"``
+    with ``shortcut`` or ``meanflow`` is the one-step regression (regression.py), which takes no other
+    option."""
     if objective == "flow":
         return flow_loss(f, x0, x1, mask, **options)
+    if objective in ("shortcut", "meanflow") and options.pop("time_sampling", "uniform") == "zero":
+        return one_step_regression_loss(f, x0, x1, mask)  # "uniform": the objective's own time draw
     if objective == "shortcut":
         return shortcut_loss(f, x0, x1, mask, **options)
     if objective == "meanflow":
