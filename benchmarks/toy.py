@@ -431,11 +431,14 @@ def objective_options(label: str) -> tuple[str, dict]:
     - ``"meanflow@0.5"``: ``meanflow_equal_fraction`` 0.5; ``"meanflow@separate"``: a named interval draw
       of ``core.objectives.meanflow.NAMED_DRAWS``; ``"meanflow@p0.5"``: the adaptive weight's power 0.5;
     - ``"regression"``: the one-step regression onto the endpoint, ``flow`` with ``time_sampling="zero"``;
+      ``"meanflow@zero"`` / ``"shortcut@zero"``: the same regression at a step-size network's one step;
     - other labels take the objective's defaults (shortcut's finest step as the policy's).
     """
     name, _, arg = label.partition("@")
     if name == "regression" and not arg:
         return "flow", {"time_sampling": "zero"}
+    if arg == "zero" and name in ("meanflow", "shortcut"):
+        return name, {"time_sampling": "zero"}
     if arg:
         if name != "meanflow":
             raise SystemExit(f"only meanflow takes @<option>, got {label!r}")

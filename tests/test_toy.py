@@ -57,6 +57,7 @@ def test_objective_labels_name_their_options_and_a_bad_one_is_one_line():
     assert toy.objective_options("meanflow@separate") == ("meanflow", toy.NAMED_DRAWS["separate"])
     assert toy.objective_options("meanflow@p0.5") == ("meanflow", {"loss_power": 0.5})
     assert toy.objective_options("meanflow@0.5") == ("meanflow", {"equal_fraction": 0.5})
+    assert toy.objective_options("meanflow@zero") == ("meanflow", {"time_sampling": "zero"})
     with pytest.raises(SystemExit, match="meanflow@<option> takes a draw of"):
         toy.objective_options("meanflow@seperate")
     task = toy.TASKS["moons"]  # the regression label trains at t = 0 in the objectives mode too
