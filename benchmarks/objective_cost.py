@@ -6,7 +6,8 @@ A step is what lerobot-train times as ``update_s``: forward (loss), backward, Ad
 The objectives are timed interleaved (flow, shortcut, meanflow, flow, ...) in one process after a warm-up,
 so a busy machine slows them alike and the ratios hold; the figure is the median per objective. The flow
 objective on a teacher's pairs (``coupling=teacher``, the teacher an untrained flow policy of the same
-network: its cost does not depend on its weights) is timed beside them at ``--teacher-nfe`` euler steps. Memory:
+network: its cost does not depend on its weights) is timed beside them at ``--teacher-nfe`` euler steps, and
+with ``--meanflow-teacher-nfe`` a MeanFlow network's one-step regression on a MeanFlow teacher's pairs. Memory:
 the tensors autograd keeps for one step's backward pass (distinct storages; what an objective adds to
 training memory on any device), and on CUDA ``torch.cuda.max_memory_allocated`` of one step. The step embedding of shortcut / MeanFlow is counted
 in FLOPs against the U-Net's (it is no extra network evaluation).
@@ -33,12 +34,13 @@ from lerobot_cot.policy.modeling_cot import CotPolicy
 OBJECTIVES = ("flow", "shortcut", "meanflow")
 
 
-def make(objective: str, quick: bool, device: str, teacher: tuple[Path, int] | None = None) -> CotPolicy:
+def make(objective: str, quick: bool, device: str, teacher: tuple[Path, int] | None = None,
+         time_sampling: str = "uniform") -> CotPolicy:  # fmt: skip
     """The policy of one row; ``teacher`` = (its checkpoint, its euler steps) for ``coupling=teacher``."""
     net = dict(TINY_NET) if quick else {"down_dims": (64, 128, 256)}
     pairs = {"coupling": "independent"} if teacher is None else {
         "coupling": "teacher", "teacher_path": str(teacher[0]), "teacher_solver": "euler",
-        "teacher_num_inference_steps": teacher[1]}  # fmt: skip
+        "teacher_num_inference_steps": teacher[1], "time_sampling": time_sampling}  # fmt: skip
     cfg = CotConfig(
         device=device,
         input_features={
@@ -63,8 +65,8 @@ def batch(cfg: CotConfig, b: int, seed: int, device: str) -> dict[str, torch.Ten
 
 class Trainer:
     def __init__(self, objective: str, quick: bool, device: str, batch_size: int,
-                 teacher: tuple[Path, int] | None = None):  # fmt: skip
-        self.policy = make(objective, quick, device, teacher)
+                 teacher: tuple[Path, int] | None = None, time_sampling: str = "uniform"):  # fmt: skip
+        self.policy = make(objective, quick, device, teacher, time_sampling)
         self.policy.train()
         self.opt = torch.optim.AdamW(self.policy.get_optim_params(), lr=1e-4)
         self.batch = batch(self.policy.config, batch_size, 0, device)
@@ -149,6 +151,9 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--device", default="cpu")
     p.add_argument("--teacher-nfe", default="2,4", help="euler steps of the teacher rows (comma-separated; '' for none)")
+    p.add_argument("--meanflow-teacher-nfe", default="",
+                   help="euler steps of rows that train a MeanFlow network's one-step regression on a MeanFlow "
+                   "teacher's pairs (time_sampling=zero; comma-separated; '' for none)")  # fmt: skip
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
     torch.set_num_threads(1)
@@ -160,6 +165,12 @@ def main() -> None:
         make("flow", a.quick, "cpu").save_pretrained(teacher_dir)
         for n in (int(x) for x in a.teacher_nfe.split(",")):
             trainers[f"flow, teacher euler {n}"] = Trainer("flow", a.quick, a.device, a.batch_size, (teacher_dir, n))
+    if a.meanflow_teacher_nfe:
+        mf_dir = Path(scratch.name) / "meanflow_teacher"
+        make("meanflow", a.quick, "cpu").save_pretrained(mf_dir)
+        for n in (int(x) for x in a.meanflow_teacher_nfe.split(",")):
+            trainers[f"meanflow regression, MeanFlow teacher euler {n}"] = Trainer(
+                "meanflow", a.quick, a.device, a.batch_size, (mf_dir, n), time_sampling="zero")
     variants = list(trainers)
     for tr in trainers.values():  # warm-up
         for _ in range(2 if a.quick else 5):

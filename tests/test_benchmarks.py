@@ -43,13 +43,15 @@ def test_train_overhead_quick():
 
 
 def test_objective_cost_quick(tmp_path):
-    _, out = run("objective_cost.py", "--quick", "--out", str(tmp_path))
+    _, out = run("objective_cost.py", "--quick", "--meanflow-teacher-nfe", "3", "--out", str(tmp_path))
     *per_objective, flops = json.loads((tmp_path / "objective_cost.json").read_text())
     assert [r["variant"] for r in per_objective] == ["flow", "shortcut", "meanflow", "flow, teacher euler 2",
-                                                     "flow, teacher euler 4"]  # fmt: skip
+                                                     "flow, teacher euler 4",
+                                                     "meanflow regression, MeanFlow teacher euler 3"]  # fmt: skip
     # the teacher rows train on pairs the teacher integrated in as many evaluations as they ask for
     assert [(r["coupling"], r["teacher_nfe"]) for r in per_objective[2:]] == [("independent", 0), ("teacher", 2),
-                                                                               ("teacher", 4)]  # fmt: skip
+                                                                               ("teacher", 4), ("teacher", 3)]  # fmt: skip
+    assert per_objective[-1]["objective"] == "meanflow"
     assert per_objective[0]["step_ratio"] == 1.0 and all(r["step_s"] > 0 for r in per_objective)
     assert all(r["saved_mib"] > 0 and r["chunk_latency_nfe1_s"] > 0 for r in per_objective)
     assert 0 < flops["step_embedding_mflop"] < flops["unet_call_mflop"]
