@@ -19,6 +19,7 @@ from helpers import (
     tiny_config,
 )
 from lerobot_cot.core.objectives import check_objective_sampling, objective_loss, sampling_step
+from lerobot_cot.core.objectives.common import bcast
 from lerobot_cot.core.objectives.flow import sample_flow_time
 from lerobot_cot.core.objectives.meanflow import meanflow_loss, meanflow_target, sample_interval
 from lerobot_cot.core.objectives.shortcut import shortcut_targets
@@ -455,7 +456,7 @@ def test_zero_time_sampling_regresses_the_one_step_of_a_step_size_network(object
 
     def f(x, t, s):
         calls.append((x, t, s))
-        return torch.tanh(x * w[0] + bcast_(t, x) * w[1] + bcast_(s, x) * w[2])
+        return torch.tanh(x * w[0] + bcast(t, x) * w[1] + bcast(s, x) * w[2])
 
     x0, x1 = torch.randn(6, 4, 2), torch.randn(6, 4, 2)
     mask = torch.ones(6, 4, dtype=torch.bool)
@@ -472,7 +473,3 @@ def test_zero_time_sampling_regresses_the_one_step_of_a_step_size_network(object
     calls.clear()
     objective_loss(objective, f, x0, x1, mask, time_sampling="uniform")
     assert any(not torch.equal(c[1], torch.zeros(6)) for c in calls)
-
-
-def bcast_(v, like):
-    return v.reshape(-1, *([1] * (like.ndim - 1)))

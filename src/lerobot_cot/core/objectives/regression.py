@@ -10,7 +10,6 @@ trained, so the student samples at euler 1. The plain flow network has no step i
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 from lerobot_cot.core.flow import target_velocity
@@ -20,6 +19,6 @@ from .common import ObjectiveOutput, VelocityNet, full_like_batch, masked_sq_err
 
 def one_step_regression_loss(f: VelocityNet, x0: Tensor, x1: Tensor, mask: Tensor | None = None) -> ObjectiveOutput:
     """Per-sample ``||f(x0, 0, 1) - (x1 - x0)||^2`` (masked as every objective's error)."""
-    pred = f(x0, torch.zeros(x0.shape[0], dtype=x0.dtype, device=x0.device), full_like_batch(x0, 1.0))
+    pred = f(x0, full_like_batch(x0, 0.0), full_like_batch(x0, 1.0))
     err = masked_sq_error(pred, target_velocity(x0, x1), mask)
     return ObjectiveOutput(err, {"mse": float(err.detach().mean())})
