@@ -17,10 +17,14 @@ evaluations in ``--work`` are reused, and so are the runs already recorded in ``
 with the same settings (a new machine, whose work folder is empty, trains only what the committed table
 lacks); the table keeps those recorded runs beside this call's ``--methods`` × ``--seeds``, so jobs run one
 (method, seed) at a time add up to one table.
+``--methods student`` is the one-step regression onto the endpoints of its seed's ``independent`` run of the
+same ``--objective`` (CFM, or MeanFlow: its teacher, trained first); ``--pair-with`` pairs every run of a
+MeanFlow table with the CFM runs of the flow table of the same maze, by seed.
 
     python benchmarks/maze2d.py --work <work>/maze2d --maze medium --out benchmarks/results/maze2d/medium
     python benchmarks/maze2d.py --work <work>/maze2d --maze large --start-cell 1,8 --seeds 1000 --out ...
     python benchmarks/maze2d.py --objective shortcut --methods independent,cot --seeds 1000,2000 --out ...
+    python benchmarks/maze2d.py --objective meanflow --methods independent,student --pair-with <flow table>/maze2d.json ...
     python benchmarks/maze2d.py --quick --work /tmp/m2 --out /tmp/m2/out       # a test runs this
 """
 
@@ -60,6 +64,7 @@ METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.c
            "student": ["--policy.coupling=teacher", "--policy.time_sampling=zero", f"--policy.teacher_solver={TEACHER_SETTING[0]}",
                        f"--policy.teacher_num_inference_steps={TEACHER_SETTING[1]}", "--policy.solver=euler", "--policy.num_inference_steps=1",
                        "--policy.scheduler_warmup_steps=500"]}  # fmt: skip
+BASE_NAMES = {"flow": "CFM", "shortcut": "shortcut", "meanflow": "MeanFlow"}  # an objective's independent run, the teacher
 STUDENT_GRID = "euler:1"  # the regression trains the velocity at t = 0 only: the one euler step
 BASELINES = {"act": "maze2d_act.json", "diffusion": "maze2d_diffusion.json"}
 QUICK = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, "--batch_size=8", "--policy.scheduler_warmup_steps=0"]}
@@ -117,17 +122,21 @@ def summarise(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dic
     return rows, "\n".join(lines) + "\n"
 
 
-def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict], str]:
-    """Each method minus CFM (``independent``) on the same training seed, mean ± s.e. of the differences.
+def paired(evals: dict[tuple[str, int], dict], demos: dict, base_name: str = "CFM",
+           base_runs: dict[int, dict] | None = None) -> tuple[list[dict], str]:  # fmt: skip
+    """Each method minus ``base_name`` on the same training seed, mean ± s.e. of the differences. The baseline is
+    ``evals``' own ``independent`` runs (CFM, or the objective's own independent run), or ``base_runs`` by
+    seed (another table's CFM), against which every method here is paired, ``independent`` too.
 
     Pairing by seed takes out what a seed does to both methods alike (the seeds' spread is most of the s.e.
     of the main table), so this is where a difference between couplings is read. Route shares are per
     demonstrated route, a fixed route rather than each run's rarer one, so a seed that swaps routes shows.
     """
     routes = _demonstrated_routes(demos)
-    base = {s: e for (m, s), e in evals.items() if m == "independent"}
+    base = base_runs if base_runs is not None else {s: e for (m, s), e in evals.items() if m == "independent"}
+    own_base = set() if base_runs is not None else {"independent"}
     rows = []
-    for method in sorted({m for m, _ in evals} - {"independent"}, key=list(METHODS).index):
+    for method in sorted({m for m, _ in evals} - own_base, key=list(METHODS).index):
         seeds = sorted(s for m, s in evals if m == method and s in base)
         if not seeds:
             continue
@@ -144,8 +153,8 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
             against = base[seeds[0]]["results"][j]
             setting = f"{first['solver']} {first['nfe_setting']}"
             if method in BASELINES or j != i:
-                setting += f" − CFM {against['solver']} {against['nfe_setting']}"
-            row = {"method": method, "baseline": "independent", "setting": setting, "seeds": seeds}
+                setting += f" − {base_name} {against['solver']} {against['nfe_setting']}"
+            row = {"method": method, "baseline": "independent" if base_runs is None else base_name, "setting": setting, "seeds": seeds}
             for _, key, _ in METRICS:
                 row[key], row[f"{key}_sem_over_seeds"] = mean_sem(
                     [a[key] - b[key] if a.get(key) is not None and b.get(key) is not None else None for a, b in pairs])
@@ -154,8 +163,8 @@ def paired(evals: dict[tuple[str, int], dict], demos: dict) -> tuple[list[dict],
             rows.append(row)
     if not rows:
         return rows, ""
-    lines = ["Paired by training seed: method − CFM (independent), mean ± s.e. of the per-seed differences", "",
-             "| method − CFM | setting | seeds | " + " | ".join(c for c, _, _ in METRICS) + " | " +
+    lines = [f"Paired by training seed: method − {base_name} (independent), mean ± s.e. of the per-seed differences", "",
+             f"| method − {base_name} | setting | seeds | " + " | ".join(c for c, _, _ in METRICS) + " | " +
              " | ".join(f"share {r}" for r in routes) + " |", "|" + " --- |" * (len(METRICS) + len(routes) + 3)]  # fmt: skip
     for r in rows:
         cells = [mean_sem_cell(r[key], r[f"{key}_sem_over_seeds"], fmt, signed=True) for _, key, fmt in METRICS]
@@ -186,6 +195,20 @@ def recorded_runs(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
         for r in e["results"]:
             recount(r)
             split_successful(r)
+    return runs
+
+
+def cfm_runs(path: Path, settings: dict) -> dict[int, dict]:
+    """The CFM (``independent``) evaluations by seed of the flow table at ``path``, recorded with ``settings``
+    but for the objective and the budget; refused in one line when its maze or evaluation differs."""
+    flow = {**settings, "objective": "flow"}
+    flow.pop("steps")  # another objective may train longer; the pairing is by seed and setting
+    report = json.loads(path.read_text()) if path.is_file() else None
+    if report is None or any(report.get(k) != v for k, v in flow.items()) or report.get("starts") != settings.get("starts"):
+        raise SystemExit(f"--pair-with {path}: not a flow maze2d.json with this maze, start and evaluation")
+    runs = {s: e for (m, s), e in recorded_runs(path, {**flow, "steps": report["steps"]}).items() if m == "independent"}
+    if not runs:
+        raise SystemExit(f"--pair-with {path}: it has no CFM (independent) runs")
     return runs
 
 
@@ -248,6 +271,8 @@ def main() -> None:
     p.add_argument("--eval-seed", type=int, default=0)
     p.add_argument("--spread-starts", action="store_true", help="rollout i from env seed EVAL_SEED + i (the demos' start spread)")
     p.add_argument("--objective", default="flow", choices=("flow", "shortcut", "meanflow"))
+    p.add_argument("--pair-with", type=Path, default=None,
+                   help="a flow table's maze2d.json (same maze and evaluation): every method here minus its CFM runs")  # fmt: skip
     p.add_argument("--parallel", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="4 demonstrations, 3 steps, 2 short rollouts, tiny network")
@@ -262,8 +287,8 @@ def main() -> None:
         p.error("--student-steps must be a positive number of steps")
     if a.objective != "flow" and (named := [m for m in methods if m in BASELINES]):
         p.error(f"--objective {a.objective} is a cot objective; {named} train their own")
-    if a.objective != "flow" and "student" in methods:
-        p.error(f"--methods student: the one-step regression is a flow student; --objective {a.objective} has none")
+    if a.objective == "shortcut" and "student" in methods:  # the pairs come from euler 5, not a power of two
+        p.error(f"--methods student: its teacher samples at {TEACHER_SETTING[0]} {TEACHER_SETTING[1]}, which a shortcut model cannot")
     extra, eval_extra = [], []
     if a.quick:
         a.episodes, a.rollouts, a.steps, a.student_steps = 4, 2, 3, 3
@@ -344,15 +369,19 @@ def main() -> None:
     evals = {j: evals[j] for j in sorted(evals, key=lambda j: (list(METHODS).index(j[0]), j[1]))}
     demo_meta = json.loads((demos / "maze_demos.json").read_text())
     rows, table = summarise(evals, demo_meta)
-    differences, paired_table = paired(evals, demo_meta)
+    differences, paired_table = paired(evals, demo_meta, BASE_NAMES[a.objective])
     if paired_table:
         table += "\n" + paired_table
+    if a.pair_with:
+        differences += (cfm := paired(evals, demo_meta, "CFM", cfm_runs(a.pair_with, settings)))[0]
+        table += "\n" + cfm[1]
     a.out.mkdir(parents=True, exist_ok=True)
     header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}, objective {a.objective}, {steps} steps, "
               f"{a.rollouts} rollouts per setting from env seed {a.eval_seed}{' + i (spread starts)' if a.spread_starts else ''}; "
               "mean ± s.e. over training seeds\n\n")  # fmt: skip
     if students := sorted({e["student_steps"] for (m, _), e in evals.items() if m == "student"}):
-        header += (f"student: the one-step regression onto its seed's CFM run at euler 5, "
+        header += (f"student: the one-step regression onto its seed's {BASE_NAMES[a.objective]} run at "
+                   f"{TEACHER_SETTING[0]} {TEACHER_SETTING[1]}, "
                    f"{' / '.join(map(str, students))} steps from its weights\n\n")  # fmt: skip
     (a.out / "maze2d.md").write_text(header + table)
     command = hide_work("python benchmarks/maze2d.py " + " ".join(sys.argv[1:]), a.work)

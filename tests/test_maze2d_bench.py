@@ -4,6 +4,8 @@ import math
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
@@ -72,6 +74,31 @@ def test_a_student_is_paired_with_cfms_one_step_and_with_its_teachers_setting():
     assert math.isclose(rows[0]["success_rate"], 0.15) and math.isclose(rows[1]["success_rate"], -0.05)
     assert math.isclose(rows[1]["route_shares"]["via B"][0], 0.05)  # 0.2 − 0.2 and 0.3 − 0.2
     assert "| student | euler 1 − CFM euler 5 | 2 | -0.05 ± 0.00 |" in table
+
+
+def test_another_objectives_table_is_paired_with_the_flow_tables_cfm_runs_by_seed(tmp_path):
+    import json
+
+    # a MeanFlow table (its own "independent" is MeanFlow) against the CFM runs of the flow table beside it
+    settings = {"maze": "medium", "start_cell": None, "steps": 6000, "objective": "meanflow", "episodes": 100,
+                "rollouts": 100, "grid": "euler:1", "eval_seed": 0}  # fmt: skip
+    flow = {**settings, "objective": "flow", "steps": 4000}
+    path = tmp_path / "maze2d.json"
+    path.write_text(json.dumps({**flow, "runs": {"independent_s1": _run(0.5, 400, 6, 4), "independent_s2": _run(0.7, 400, 9, 1),
+                                                 "cot_s1": _run(0.0, 400, 0, 0)}}))  # fmt: skip
+    base = maze2d.cfm_runs(path, settings)
+    assert sorted(base) == [1, 2]  # CFM's runs only, by seed
+    evals = {("independent", 1): _run(0.6, 400, 5, 5), ("independent", 2): _run(0.8, 400, 8, 2),
+             ("student", 1): _run(0.9, 400, 7, 3)}  # fmt: skip
+    rows, table = maze2d.paired(evals, DEMOS, "CFM", base)
+    assert [(r["method"], r["seeds"], r["baseline"]) for r in rows] == [("independent", [1, 2], "CFM"), ("student", [1], "CFM")]
+    assert math.isclose(rows[0]["success_rate"], 0.1) and math.isclose(rows[1]["success_rate"], 0.4)
+    assert math.isclose(rows[1]["route_shares"]["via B"][0], 0.3 - 0.4)
+    assert "| method − CFM |" in table and "| student | euler 1 | 1 | +0.40 |" in table
+    # another maze or evaluation is refused, not paired
+    path.write_text(json.dumps({**flow, "rollouts": 50, "runs": {"independent_s1": _run(0.5, 400, 6, 4)}}))
+    with pytest.raises(SystemExit, match="not a flow maze2d.json"):
+        maze2d.cfm_runs(path, settings)
 
 
 def test_no_paired_block_without_cfm_runs():
