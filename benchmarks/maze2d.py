@@ -287,6 +287,8 @@ def main() -> None:
         p.error("--student-steps must be a positive number of steps")
     if a.objective != "flow" and (named := [m for m in methods if m in BASELINES]):
         p.error(f"--objective {a.objective} is a cot objective; {named} train their own")
+    if a.pair_with and a.objective == "flow":
+        p.error("--pair-with: a flow table's own independent runs are its CFM already")
     if a.objective == "shortcut" and "student" in methods:  # the pairs come from euler 5, not a power of two
         p.error(f"--methods student: its teacher samples at {TEACHER_SETTING[0]} {TEACHER_SETTING[1]}, which a shortcut model cannot")
     extra, eval_extra = [], []
