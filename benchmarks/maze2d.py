@@ -64,7 +64,9 @@ METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.c
            "student": ["--policy.coupling=teacher", "--policy.time_sampling=zero", f"--policy.teacher_solver={TEACHER_SETTING[0]}",
                        f"--policy.teacher_num_inference_steps={TEACHER_SETTING[1]}", "--policy.solver=euler", "--policy.num_inference_steps=1",
                        "--policy.scheduler_warmup_steps=500"]}  # fmt: skip
-BASE_NAMES = {"flow": "CFM", "shortcut": "shortcut", "meanflow": "MeanFlow"}  # an objective's independent run, the teacher
+# an objective's independent run in the paired tables: a shortcut table compares couplings (CFM's pairs against
+# COT's), a MeanFlow table's students their MeanFlow teacher
+BASE_NAMES = {"flow": "CFM", "shortcut": "CFM", "meanflow": "MeanFlow"}
 STUDENT_GRID = "euler:1"  # the regression trains the velocity at t = 0 only: the one euler step
 BASELINES = {"act": "maze2d_act.json", "diffusion": "maze2d_diffusion.json"}
 QUICK = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, "--batch_size=8", "--policy.scheduler_warmup_steps=0"]}
@@ -200,16 +202,12 @@ def recorded_runs(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
 
 def cfm_runs(path: Path, settings: dict) -> dict[int, dict]:
     """The CFM (``independent``) evaluations by seed of the flow table at ``path``, recorded with ``settings``
-    but for the objective and the budget; refused in one line when its maze or evaluation differs."""
-    flow = {**settings, "objective": "flow"}
-    flow.pop("steps")  # another objective may train longer; the pairing is by seed and setting
-    report = json.loads(path.read_text()) if path.is_file() else None
-    if report is None or any(report.get(k) != v for k, v in flow.items()) or report.get("starts") != settings.get("starts"):
-        raise SystemExit(f"--pair-with {path}: not a flow maze2d.json with this maze, start and evaluation")
-    runs = {s: e for (m, s), e in recorded_runs(path, {**flow, "steps": report["steps"]}).items() if m == "independent"}
-    if not runs:
-        raise SystemExit(f"--pair-with {path}: it has no CFM (independent) runs")
-    return runs
+    but for the objective and the budget; refused in one line when it has none with its maze or evaluation."""
+    steps = json.loads(path.read_text()).get("steps") if path.is_file() else None  # another objective may train longer
+    runs = recorded_runs(path, {**settings, "objective": "flow", "steps": steps})
+    if not (cfm := {s: e for (m, s), e in runs.items() if m == "independent"}):
+        raise SystemExit(f"--pair-with {path}: not a flow maze2d.json with CFM runs of this maze, start and evaluation")
+    return cfm
 
 
 RECOUNT = "steps_to_goal_recount"
@@ -360,6 +358,7 @@ def main() -> None:
                 "episodes": a.episodes, "rollouts": a.rollouts, "grid": a.grid, "eval_seed": a.eval_seed}  # fmt: skip
     if a.spread_starts:  # only then, so the reports of one start from before the option still match
         settings["starts"] = "spread"
+    cfm_base = cfm_runs(a.pair_with, settings) if a.pair_with else None  # refused before anything trains
     recorded = recorded_runs(a.out / "maze2d.json", settings)
     todo = [(m, s) for m in methods for s in seeds if (m, s) not in recorded]
     with ThreadPoolExecutor(a.parallel) as pool:
@@ -374,8 +373,8 @@ def main() -> None:
     differences, paired_table = paired(evals, demo_meta, BASE_NAMES[a.objective])
     if paired_table:
         table += "\n" + paired_table
-    if a.pair_with:
-        differences += (cfm := paired(evals, demo_meta, "CFM", cfm_runs(a.pair_with, settings)))[0]
+    if cfm_base is not None:
+        differences += (cfm := paired(evals, demo_meta, "CFM", cfm_base))[0]
         table += "\n" + cfm[1]
     a.out.mkdir(parents=True, exist_ok=True)
     header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}, objective {a.objective}, {steps} steps, "
