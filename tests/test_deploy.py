@@ -1,6 +1,6 @@
 """Deployment end to end on the simulated robot, in subprocesses, on localhost only:
-lerobot-rollout with sync and Real-Time Chunking inference, and LeRobot's async robot client against
-lerobot-cot-policy-server.
+lerobot-rollout with sync and Real-Time Chunking inference, and LeRobot's async robot client (through
+lerobot-cot-robot-client, which stops it cleanly on SIGINT) against lerobot-cot-policy-server.
 
 Rates are checked in ticks of the robot's clock, never in wall-clock time: at 20 ticks per second a
 tiny network has 50 ms per tick, so "an action arrived in at least half the ticks" leaves a busy
@@ -9,12 +9,15 @@ machine a wide margin while still failing a rollout that stalls or sends nothing
 
 import json
 import os
+import queue
+import random
 import shutil
 import signal
 import socket
 import subprocess
+import threading
 import time
-import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -219,8 +222,8 @@ def test_async_policy_server_serves_a_student_without_its_teacher(student_checkp
     serve_robot_client(*student_checkpoint, "async_student.jsonl")
 
 
-# The robot client imports this (a sitecustomize.py first on its PYTHONPATH): SIGUSR1 writes every
-# thread's stack to COT_TEST_STACKS_FILE, from C, so a process deadlocked with the GIL held still answers.
+# A robot client imports this (a sitecustomize.py first on its PYTHONPATH): SIGUSR1 writes every thread's
+# stack to COT_TEST_STACKS_FILE, from C, so a process deadlocked with the GIL held still answers.
 _STACKS_ON_SIGUSR1 = """\
 import faulthandler, os, signal
 if os.environ.get("COT_TEST_STACKS_FILE"):
@@ -228,37 +231,39 @@ if os.environ.get("COT_TEST_STACKS_FILE"):
 """
 
 
-def stuck_client_stacks(client: subprocess.Popen, stacks: Path) -> str:
-    """The stacks of a robot client that outlived its SIGINT by 30 s; the client is killed.
+def client_env(tmp: Path, env: dict, name: str) -> tuple[dict, Path]:
+    """A robot client's environment, armed to write its stacks on SIGUSR1, and the file they go to."""
+    hook, stacks = tmp / f"{name}.hook", tmp / f"{name}.stacks.txt"
+    hook.mkdir(exist_ok=True)
+    (hook / "sitecustomize.py").write_text(_STACKS_ON_SIGUSR1)
+    path = os.pathsep.join([str(hook), *filter(None, [env.get("PYTHONPATH")])])
+    return {**env, "PYTHONPATH": path, "COT_TEST_STACKS_FILE": str(stacks)}, stacks
 
-    LeRobot's client stops on SIGINT by disconnecting the robot (which writes the log's summary), closing
-    its gRPC channel and joining its receiver thread. The KeyboardInterrupt lands wherever the main thread
-    is; rarely, on a loaded machine, the shutdown after the robot's disconnect never ends (once in CI; gRPC
-    documents deadlocks of Channel.close() after an exception raised during an RPC, grpc/grpc#19973). That
-    is LeRobot's and gRPC's code, after the plugin's part: the caller still requires the summary, so a
-    robot that was never disconnected fails the test, and the stacks go into a warning.
-    """
-    client.send_signal(signal.SIGUSR1)
+
+def stacks_and_kill(proc: subprocess.Popen, stacks: Path) -> str:
+    """The stacks of a process that outlived its stop (see _STACKS_ON_SIGUSR1); the process is killed."""
+    proc.send_signal(signal.SIGUSR1)
     time.sleep(2)
-    client.kill()
+    proc.kill()
+    proc.wait()
     return stacks.read_text(errors="replace") if stacks.is_file() else "(no stacks written)"
 
 
-def serve_robot_client(tmp: Path, env: dict, ckpt: Path, log_name: str) -> None:
-    """lerobot-cot-policy-server + LeRobot's robot client on the simulated robot: 50 actions, clean stops."""
-    pytest.importorskip("grpc")
-    port = free_port()
-    log = tmp / log_name
-    hook, stacks = tmp / f"{log_name}.hook", tmp / f"{log_name}.stacks.txt"
-    hook.mkdir(exist_ok=True)
-    (hook / "sitecustomize.py").write_text(_STACKS_ON_SIGUSR1)
-    client_env = {**env, "PYTHONPATH": os.pathsep.join([str(hook), *filter(None, [env.get("PYTHONPATH")])]),
-                  "COT_TEST_STACKS_FILE": str(stacks)}  # fmt: skip
-    server = subprocess.Popen(
-        [str(BIN / "lerobot-cot-policy-server"), "--host=127.0.0.1", f"--port={port}", "--fps=50"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp,
-    )  # fmt: skip
-    client = None
+def tail(path: Path, n: int = 3000) -> str:
+    return path.read_text(errors="replace")[-n:] if path.is_file() else "(no output)"
+
+
+@contextmanager
+def policy_server(tmp: Path, env: dict, name: str):
+    """lerobot-cot-policy-server on a free port, its output in a file (a pipe read only at the end fills
+    up and blocks the server); yields (port, output file). On exit it is stopped with SIGINT and must exit 0
+    having said it stopped."""
+    port, out = free_port(), tmp / f"{name}.server.log"
+    with open(out, "w") as f:
+        server = subprocess.Popen(
+            [str(BIN / "lerobot-cot-policy-server"), "--host=127.0.0.1", f"--port={port}", "--fps=50"],
+            env=env, stdout=f, stderr=subprocess.STDOUT, cwd=tmp,
+        )  # fmt: skip
     try:
         deadline = time.monotonic() + 240
         while server.poll() is None and time.monotonic() < deadline:  # LeRobot's client gives up at once
@@ -266,46 +271,118 @@ def serve_robot_client(tmp: Path, env: dict, ckpt: Path, log_name: str) -> None:
                 if sock.connect_ex(("127.0.0.1", port)) == 0:
                     break
             time.sleep(0.2)
-        assert server.poll() is None, server.communicate()[0][-3000:]
-        client = subprocess.Popen(
-            [str(BIN / "python"), "-m", "lerobot.async_inference.robot_client",
-             f"--server_address=127.0.0.1:{port}", "--robot.type=cot_sim_pointmaze", f"--robot.log_path={log}",
-             "--robot.fps=50", "--fps=50", "--policy_type=cot", f"--pretrained_name_or_path={ckpt}",
-             "--actions_per_chunk=8", "--policy_device=cpu"],
-            env=client_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp,
-        )  # fmt: skip
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and client.poll() is None:
-            if log.is_file() and log.read_text().count('"event": "action"') >= 50:
-                break
-            time.sleep(0.5)
-        assert client.poll() is None, client.communicate()[0][-3000:]
-        reached = log.read_text().count('"event": "action"')
-        assert reached >= 50, f"{reached} actions in 240 s:\n{client.communicate(timeout=5)[0][-3000:]}"
-        client.send_signal(signal.SIGINT)  # LeRobot's client runs until interrupted
-        try:
-            client_out, client_stacks = client.communicate(timeout=30)[0], None
-        except subprocess.TimeoutExpired:  # see the note on stuck_client_stacks
-            client_stacks = stuck_client_stacks(client, stacks)
-            client_out = client.communicate()[0]
+        assert server.poll() is None, tail(out)
+        yield port, out
     finally:
-        if client is not None and client.poll() is None:
-            client.kill()
         server.send_signal(signal.SIGINT)
-        server_out = server.communicate(timeout=60)[0]
-    try:
-        actions, summary = robot_log(log)  # the summary is written when the client disconnects the robot
-    except AssertionError as e:  # say what the client printed (and where it hung, if it did)
-        raise AssertionError(f"{e}\nclient:\n{client_out[-3000:]}\nstacks:\n{client_stacks}") from None
-    if client_stacks is None:
-        assert "Client stopped" in client_out, client_out[-3000:]
-    else:
-        warnings.warn(f"LeRobot's robot client disconnected the robot on SIGINT but did not exit in 30 s; "
-                      f"killed. Its stacks:\n{client_stacks}", stacklevel=1)  # fmt: skip
-    assert server.returncode == 0, server_out[-3000:]
-    assert "policies accepted" in server_out and "'cot'" in server_out
-    assert "Traceback" not in server_out, server_out[-3000:]
-    assert "lerobot-cot-policy-server: stopped" in server_out
+        try:
+            server.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+            pytest.fail(f"lerobot-cot-policy-server did not stop within 60 s of SIGINT:\n{tail(out)}")
+    text = out.read_text(errors="replace")
+    assert server.returncode == 0, text[-3000:]
+    assert "policies accepted" in text and "'cot'" in text
+    assert "Traceback" not in text, text[-3000:]
+    assert "lerobot-cot-policy-server: stopped" in text
+
+
+def client_args(port: int, ckpt: Path, log: Path) -> list[str]:
+    """LeRobot's robot-client arguments for the simulated robot (lerobot-cot-robot-client takes the same)."""
+    return [f"--server_address=127.0.0.1:{port}", "--robot.type=cot_sim_pointmaze", f"--robot.log_path={log}",
+            "--robot.fps=50", "--fps=50", "--policy_type=cot", f"--pretrained_name_or_path={ckpt}",
+            "--actions_per_chunk=8", "--policy_device=cpu"]  # fmt: skip
+
+
+def action_count(log: Path) -> int:
+    return log.read_text().count('"event": "action"') if log.is_file() else 0
+
+
+def serve_robot_client(tmp: Path, env: dict, ckpt: Path, log_name: str) -> None:
+    """lerobot-cot-policy-server + lerobot-cot-robot-client on the simulated robot: 50 actions, then a
+    SIGINT that the client must answer by stopping within 30 s (or the test fails, with its stacks)."""
+    pytest.importorskip("grpc")
+    log, client_out = tmp / log_name, tmp / f"{log_name}.client.log"
+    cenv, stacks = client_env(tmp, env, log_name)
+    with policy_server(tmp, env, log_name) as (port, _):
+        with open(client_out, "w") as f:
+            client = subprocess.Popen([str(BIN / "lerobot-cot-robot-client"), *client_args(port, ckpt, log)],
+                                      env=cenv, stdout=f, stderr=subprocess.STDOUT, cwd=tmp)  # fmt: skip
+        try:
+            deadline = time.monotonic() + 240
+            while time.monotonic() < deadline and client.poll() is None and action_count(log) < 50:
+                time.sleep(0.5)
+            assert client.poll() is None, tail(client_out)
+            assert action_count(log) >= 50, f"{action_count(log)} actions in 240 s:\n{tail(client_out)}"
+            client.send_signal(signal.SIGINT)
+            try:
+                client.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"the robot client did not exit within 30 s of its SIGINT. Its stacks:\n"
+                            f"{stacks_and_kill(client, stacks)}\nits output:\n{tail(client_out)}")  # fmt: skip
+        finally:
+            if client.poll() is None:
+                client.kill()
+                client.wait()
+    out = client_out.read_text(errors="replace")
+    assert client.returncode == 0, out[-3000:]
+    assert "SIGINT: control loop stopped" in out and "Client stopped" in out, out[-3000:]
+    assert "Traceback" not in out, out[-3000:]
+    actions, summary = robot_log(log)  # the summary is written when the client disconnects the robot
     assert len(actions) >= 50
     assert all(-1 <= v <= 1 for a in actions for v in a["action"])
-    assert os.path.getsize(log) > 0 and summary["actions"] == len(actions)
+    assert summary["actions"] == len(actions)
+
+
+LOOP = Path(__file__).with_name("robot_client_loop.py")
+
+
+def test_robot_client_stops_within_10_s_of_each_of_20_sigints_at_random_delays(checkpoint):
+    """20 runs of lerobot-cot-robot-client's client in one process (tests/robot_client_loop.py), each
+    interrupted by SIGINT at a random delay after its robot's first 3 actions: each must stop cleanly
+    (the robot disconnected, no KeyboardInterrupt out of the client) within 10 s, or the test fails with
+    the stacks of every thread."""
+    pytest.importorskip("grpc")
+    tmp, env, ckpt = checkpoint
+    runs, rng = 20, random.Random(0)
+    cenv, stacks = client_env(tmp, env, "sigints")
+    err = tmp / "sigints.client.log"
+    with policy_server(tmp, env, "sigints") as (port, _), open(err, "w") as f:
+        loop = subprocess.Popen([str(BIN / "python"), str(LOOP), str(runs), *client_args(port, ckpt, tmp / "sigint_{i}.jsonl")],
+                                env=cenv, stdout=subprocess.PIPE, stderr=f, text=True, cwd=tmp)  # fmt: skip
+        lines: queue.Queue[str] = queue.Queue()  # its stdout holds only the loop's markers
+        threading.Thread(target=lambda: [lines.put(x.strip()) for x in loop.stdout], daemon=True).start()
+
+        def next_marker(timeout: float) -> str | None:
+            try:
+                return lines.get(timeout=timeout)
+            except queue.Empty:
+                return None
+
+        try:
+            stopped_in = []
+            for i in range(runs):
+                log, deadline = tmp / f"sigint_{i}.jsonl", time.monotonic() + 120
+                while time.monotonic() < deadline and loop.poll() is None and action_count(log) < 3:
+                    time.sleep(0.1)
+                assert action_count(log) >= 3, f"run {i}: {action_count(log)} actions in 120 s:\n{tail(err)}"
+                delay = rng.uniform(0.0, 1.0)
+                time.sleep(delay)
+                sent = time.monotonic()
+                loop.send_signal(signal.SIGINT)
+                marker = next_marker(10.0)
+                while marker is not None and marker.startswith("start"):
+                    marker = next_marker(10.0 - (time.monotonic() - sent))
+                if marker is None:
+                    pytest.fail(f"run {i}: no stop within 10 s of a SIGINT {delay:.2f} s after its 3rd action. "
+                                f"Stacks:\n{stacks_and_kill(loop, stacks)}\noutput:\n{tail(err)}")  # fmt: skip
+                assert marker == f"stopped {i}", f"run {i}: {marker!r} (a KeyboardInterrupt left the client):\n{tail(err)}"
+                stopped_in.append(time.monotonic() - sent)
+                robot_log(log)  # the robot was disconnected: its summary is there
+            assert loop.wait(timeout=30) == 0, tail(err)
+        finally:
+            if loop.poll() is None:
+                loop.kill()
+                loop.wait()
+    assert len(stopped_in) == runs and max(stopped_in) < 10.0

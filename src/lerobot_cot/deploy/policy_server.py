@@ -5,10 +5,11 @@ hard-coded ``SUPPORTED_POLICIES`` and never runs plugin discovery. This command 
 adds ``cot`` to that list in place (LeRobot's module reads the same list object), and serves LeRobot's own ``PolicyServer`` with the same flags (``--host``, ``--port``,
 ``--fps``, ``--inference_latency``, ``--obs_queue_timeout``); LeRobot's code is not edited. It also
 clears the policy's observation history when a new client says it is ready, so one client's last
-frames never become the next one's history. Robots connect with LeRobot's client unchanged::
+frames never become the next one's history. Robots connect with LeRobot's client, or with
+``lerobot-cot-robot-client`` (the same client and arguments, with a clean Ctrl-C)::
 
     lerobot-cot-policy-server --host=127.0.0.1 --port=8080
-    python -m lerobot.async_inference.robot_client --server_address=127.0.0.1:8080 \\
+    lerobot-cot-robot-client --server_address=127.0.0.1:8080 \\
         --robot.type=cot_sim_pointmaze --policy_type=cot --pretrained_name_or_path=<checkpoint> \\
         --actions_per_chunk=8 --policy_device=cpu
 
