@@ -28,13 +28,16 @@ def lerobot_home(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_image_ds(tmp_path_factory):
-    """Images (32x32) + state, 4 episodes of 24 frames."""
+    """Images (64x64) + state, 4 episodes of 24 frames.
+
+    64 x 64 (crops of 60): the ResNet's last feature map is 2 x 2, so the encoding depends on the image. At
+    32 x 32 it is 1 x 1, the spatial softmax's keypoint is fixed and the encoder ignores the image."""
     from lerobot.datasets import LeRobotDatasetMetadata
 
     from helpers import make_tiny_dataset
 
     root = tmp_path_factory.mktemp("ds") / "tiny_image"
-    make_tiny_dataset(root, repo_id="local/tiny_image", image_hw=(32, 32))
+    make_tiny_dataset(root, repo_id="local/tiny_image", image_hw=(64, 64))
     return LeRobotDatasetMetadata("local/tiny_image", root=root)
 
 

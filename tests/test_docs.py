@@ -32,12 +32,14 @@ def test_ci_runs_the_readme_test_command():
 
 
 def test_defaults_are_the_papers_simulation_settings():
-    from lerobot_cot.policy.configuration_cot import CotConfig
+    from lerobot_cot.policy.configuration_cot import CotConfig, default_sampler
 
     d = {f.name: f.default for f in dataclasses.fields(CotConfig) if f.default is not dataclasses.MISSING}
     assert (d["n_obs_steps"], d["horizon"], d["n_action_steps"]) == (2, 16, 8)
     assert (d["coupling"], d["num_clusters"], d["pca_components"]) == ("cot", 64, 100)
-    assert (d["solver"], d["num_inference_steps"], d["crop_shape"]) == ("midpoint", 2, (76, 76))
+    assert d["crop_shape"] == (76, 76)
+    # the sampler fields default to None, resolved per training: the paper's midpoint 2 for a flow
+    assert default_sampler(d["time_sampling"], d["solver"], d["num_inference_steps"]) == ("midpoint", 2)
     assert (
         d["down_dims"] == (512, 1024, 2048)
         and d["use_group_norm"]

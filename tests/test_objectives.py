@@ -212,6 +212,10 @@ def test_the_policy_gives_shortcut_the_ema_weights_in_eval_mode_on_the_online_cr
 
     monkeypatch.setattr(modeling, "objective_loss", capture)
     batch = random_batch(cfg, batch_size=16, seed=1)
+    with torch.no_grad():  # first, that the check can fail: two crop offsets of the same images encode apart
+        corner, shifted = ({**batch, "observation.image": batch["observation.image"][..., i : i + 60, i : i + 60]}
+                           for i in (0, 4))  # fmt: skip
+        assert (policy.ema_model.encode(corner) - policy.ema_model.encode(shifted)).abs().max() > 1e-3
     policy(batch)
     g = torch.Generator().manual_seed(4)
     x, t, s = torch.randn(2, 16, 2, generator=g), torch.rand(2, generator=g), torch.full((2,), 0.25)

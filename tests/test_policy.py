@@ -28,6 +28,7 @@ def test_forward_loss_and_gradients(request, ds_name, coupling, cache):
     cfg = config_for(meta, coupling=coupling, coupler_cache_dir=cache)
     policy = CotPolicy(cfg, dataset_meta=meta)
     batch = real_batch(meta, cfg)
+    torch.manual_seed(3)
     loss, info = policy(batch)
     assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
@@ -35,6 +36,15 @@ def test_forward_loss_and_gradients(request, ds_name, coupling, cache):
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert sum(g.abs().sum() for g in grads) > 0
     assert all(p.grad is None for p in policy.ema_model.parameters())
+    if cfg.image_features:  # the images reach the loss: the backbone learns, and other images encode otherwise
+        assert policy.model.rgb_encoder[0].backbone[0].weight.grad.abs().sum() > 0
+        other = {**batch, "observation.image": batch["observation.image"].flip(0)}
+        with torch.no_grad():
+            torch.manual_seed(5)  # the same random crops for both
+            a = policy.model.encode(batch)
+            torch.manual_seed(5)
+            b = policy.model.encode(other)
+        assert (a - b).abs().max() > 1e-3
     assert set(info) >= {"gamma", "cost_before", "cost_after"}
     if coupling == "cot":
         assert info["gamma"] > 0 and 1 <= info["clusters"] <= 4
@@ -67,7 +77,7 @@ def test_select_action_refills_every_n_action_steps(tiny_image_ds, cache):
         return original(*a, **k)
 
     policy.predict_action_chunk = counted
-    obs = {"observation.state": torch.randn(3, 2), "observation.image": torch.rand(3, 3, 32, 32)}
+    obs = {"observation.state": torch.randn(3, 2), "observation.image": torch.rand(3, 3, 64, 64)}
     for i in range(9):
         a = policy.select_action(dict(obs))
         assert a.shape == (3, 2)
@@ -109,7 +119,7 @@ def test_save_load_round_trip(tiny_image_ds, cache, tmp_path):
         assert torch.equal(sd[k], sd2[k]), k
     assert loaded.coupler.is_fitted and int(loaded.num_updates) == 3
     policy.eval()
-    obs = {"observation.state": torch.randn(2, 2), "observation.image": torch.rand(2, 3, 32, 32)}
+    obs = {"observation.state": torch.randn(2, 2), "observation.image": torch.rand(2, 3, 64, 64)}
     torch.manual_seed(7)
     a1 = policy.select_action(dict(obs))
     torch.manual_seed(7)
@@ -267,14 +277,14 @@ def test_inference_input_errors(tiny_image_ds, cache):
     with pytest.raises(KeyError, match="observation.image"):
         policy.select_action({"observation.state": torch.randn(1, 2)})
     with pytest.raises(
-        ValueError, match=r"'observation.image' has shape \(1, 3, 96, 96\); expected \(B, 3, 32, 32\)"
+        ValueError, match=r"'observation.image' has shape \(1, 3, 96, 96\); expected \(B, 3, 64, 64\)"
     ):
         policy.select_action(
             {"observation.state": torch.randn(1, 2), "observation.image": torch.rand(1, 3, 96, 96)}
         )
     with pytest.raises(ValueError, match=r"'observation.state' has shape \(1, 5\); expected \(B, 2\)"):
         policy.select_action(
-            {"observation.state": torch.randn(1, 5), "observation.image": torch.rand(1, 3, 32, 32)}
+            {"observation.state": torch.randn(1, 5), "observation.image": torch.rand(1, 3, 64, 64)}
         )
 
 
@@ -286,16 +296,29 @@ def test_two_cameras_and_a_coupler_fit_by_hand():
     from lerobot_cot.core.condition_coupler import fit_coupler
     from lerobot_cot.policy.coupler_data import coupler_blocks
 
-    cfg = tiny_config(image_hw=(24, 24), crop_shape=(20, 20))
-    cfg.input_features["observation.images.wrist"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 24, 24))
+    # 64 x 64 (crops of 60): the encoders' 2 x 2 feature maps make the encoding depend on the image
+    cfg = tiny_config(image_hw=(64, 64), crop_shape=(60, 60))
+    cfg.input_features["observation.images.wrist"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 64, 64))
     policy = CotPolicy(cfg)
-    assert policy.coupler.image_dim == 2 * 2 * 3 * 24 * 24
+    assert policy.coupler.image_dim == 2 * 2 * 3 * 64 * 64
     batches = [random_batch(cfg, 16, seed=s) for s in range(4)]
     fit_coupler(policy.coupler, lambda: (coupler_blocks(b, cfg) for b in batches), 64, progress=False)
     loss, info = policy(batches[0])
     assert torch.isfinite(loss) and info["clusters"] >= 1
     assert len(policy.model.rgb_encoder) == 2
     policy.eval()
+    # each camera reaches its own encoder: another wrist image moves the wrist block only, and the block is
+    # that encoder's features of that image
+    with torch.no_grad():
+        base = policy.model.encode(batches[1]).view(16, cfg.n_obs_steps, -1)
+        other = {**batches[1], "observation.images.wrist": batches[2]["observation.images.wrist"]}
+        moved = policy.model.encode(other).view(16, cfg.n_obs_steps, -1)
+        d = policy.model.rgb_encoder[1].feature_dim
+        wrist = policy.model.rgb_encoder[1](other["observation.images.wrist"].flatten(0, 1)).view(16, cfg.n_obs_steps, d)
+    state_and_front = 2 + policy.model.rgb_encoder[0].feature_dim
+    torch.testing.assert_close(moved[..., :state_and_front], base[..., :state_and_front], rtol=0, atol=0)
+    assert (moved[..., state_and_front:] - base[..., state_and_front:]).abs().max() > 1e-3
+    torch.testing.assert_close(moved[..., state_and_front:], wrist)
     obs = {k: v[:, -1] for k, v in batches[1].items() if k.startswith("observation")}
     assert policy.select_action(obs).shape == (16, 2)
 

@@ -3,7 +3,8 @@
 Defaults are the paper's simulation settings (Sochopoulos et al., 2025), which follow Diffusion
 Policy's Push-T setup: 2 observations, chunks of 16 actions of which 8 are executed, the
 Diffusion Policy 1-D U-Net with FiLM and a ResNet-18 image encoder (random init, GroupNorm, spatial
-softmax), and a midpoint solver at 2 network evaluations per chunk.
+softmax), and a midpoint solver at 2 network evaluations per chunk (euler 1 for a ``time_sampling="zero"``
+student, the one step it is trained for).
 """
 
 import math
@@ -22,7 +23,7 @@ from lerobot.utils.constants import OBS_STATE
 from lerobot_cot.core.coupling import BLOCK_SCALINGS, COUPLINGS, GAMMA_RULES
 from lerobot_cot.core.objectives import OBJECTIVES, TIME_SAMPLINGS, check_objective_sampling
 from lerobot_cot.core.objectives.meanflow import INTERVAL_DRAWS, LOSS_REDUCTIONS
-from lerobot_cot.core.solvers import SOLVERS, check_solver
+from lerobot_cot.core.solvers import FIXED_STEP_SOLVERS, SOLVERS, check_solver
 from lerobot_cot.policy.rtc import CotRTCConfig, check_rtc_config
 
 _POSITIVE_INTS = (
@@ -52,8 +53,9 @@ FIELD_RANGES: dict[str, str] = {
     "teacher_path": "a checkpoint (local folder or Hub id) when coupling='teacher', else None",
     "teacher_solver": f"None (the teacher's own) or one of {[s for s in SOLVERS if s != 'adaflow']}",
     "teacher_num_inference_steps": "None (the teacher's own) or an integer >= 1",
-    "solver": f"one of {list(SOLVERS)}",
-    "num_inference_steps": "an integer >= 1, a multiple of 2 for midpoint and of 4 for rk4",
+    "solver": f"one of {list(SOLVERS)}, or None (euler for time_sampling='zero', else midpoint)",
+    "num_inference_steps": "an integer >= 1, a multiple of 2 for midpoint and of 4 for rk4, or None (1 for "
+    "time_sampling='zero' at euler, else 2)",
     "gamma": "'auto' or a finite float >= 0",
     "gamma_ratio": "a finite float > 0",
     "gamma_rule": f"one of {list(GAMMA_RULES)}",
@@ -97,6 +99,23 @@ FIELD_RANGES: dict[str, str] = {
 }
 
 
+def default_sampler(
+    time_sampling: str, solver: str | None, num_inference_steps: int | None
+) -> tuple[str, int]:
+    """``(solver, num_inference_steps)`` with each None replaced by the training's own default.
+
+    ``time_sampling="zero"`` trains the one euler step only, so its default is euler 1 (a solver set alone
+    gets one step of it: midpoint 2, rk4 4); every other training defaults to midpoint 2 (the paper's).
+    A value that is set is kept as it is (the config's checks judge it).
+    """
+    if time_sampling == "zero":
+        solver = "euler" if solver is None else solver
+        if num_inference_steps is None:
+            num_inference_steps = FIXED_STEP_SOLVERS.get(solver, 1)
+        return solver, num_inference_steps
+    return ("midpoint" if solver is None else solver), (2 if num_inference_steps is None else num_inference_steps)
+
+
 @PreTrainedConfig.register_subclass("cot")
 @dataclass
 class CotConfig(PreTrainedConfig):
@@ -137,8 +156,9 @@ class CotConfig(PreTrainedConfig):
         teacher_path: The teacher checkpoint of ``coupling="teacher"`` (a ``pretrained_model`` folder or a
             Hub id), loaded frozen in eval mode on the student's device when training starts; never
             needed to load or evaluate the student (the path is kept for provenance and the model card).
-            The teacher must be a ``cot`` policy with the same features, ``horizon`` and ``n_obs_steps``,
-            not itself trained with ``coupling="teacher"``.
+            The teacher must be a ``cot`` policy with the same features, ``horizon``, ``n_obs_steps`` and
+            ``normalization_mapping``, not itself trained with ``coupling="teacher"``, whose saved normaliser
+            holds the student's dataset stats (within relative 1e-4 + absolute 1e-6; docs/guide.md).
         teacher_solver, teacher_num_inference_steps: The teacher's sampler for the pairs (None: the
             teacher config's own ``solver`` / ``num_inference_steps``).
         teacher_init: Start the student from the teacher's (EMA) weights; False starts it fresh.
@@ -177,11 +197,14 @@ class CotConfig(PreTrainedConfig):
 
     Inference:
         solver: ``euler``, ``midpoint``, ``rk4``, adaptive ``dopri5``, or ``adaflow`` (AdaFlow's per-sample
-            Euler steps sized by the variance head; needs ``adaflow=true`` and a trained head).
+            Euler steps sized by the variance head; needs ``adaflow=true`` and a trained head). None (the
+            default) is the training's own: ``euler`` for ``time_sampling="zero"``, else ``midpoint``. The
+            config holds the resolved value, so a saved checkpoint keeps it.
         num_inference_steps: Network evaluations per chunk (NFE) for the fixed-step solvers; must be
             a multiple of the solver's evaluations per step (1, 2, 4). Ignored by ``dopri5``. For
             ``adaflow`` the most Euler steps (= evaluations) a sample may take, N: each step is at least
-            ``1 / N`` long.
+            ``1 / N`` long. None (the default): one step of the solver for ``time_sampling="zero"`` (euler
+            1), else 2.
         ode_atol, ode_rtol: dopri5 tolerances.
         ode_max_nfe: dopri5 never spends more evaluations than this: it stops with an error instead of
             starting a step (6 evaluations) that would pass it. Its step size is shared by the batch.
@@ -303,9 +326,9 @@ class CotConfig(PreTrainedConfig):
     teacher_num_inference_steps: int | None = None
     teacher_init: bool = True
 
-    # Inference
-    solver: str = "midpoint"
-    num_inference_steps: int = 2
+    # Inference (None: the default of the training, see default_sampler)
+    solver: str | None = None
+    num_inference_steps: int | None = None
     ode_atol: float = 1e-5
     ode_rtol: float = 1e-5
     ode_max_nfe: int = 1000
@@ -352,6 +375,9 @@ class CotConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        # before every check: the rest of the package, and the saved config.json, see concrete values
+        self.solver, self.num_inference_steps = default_sampler(self.time_sampling, self.solver,
+                                                                self.num_inference_steps)  # fmt: skip
         self.gamma = str(self.gamma)
         if self.crop_shape is not None:
             self.crop_shape = tuple(self.crop_shape)
@@ -380,7 +406,8 @@ class CotConfig(PreTrainedConfig):
         if self.coupling == "teacher" and self.adaflow:
             raise ValueError("`adaflow`=true trains a head on a frozen flow; it takes no coupling='teacher'.")
         if self.time_sampling == "zero" and (self.solver, self.num_inference_steps) != ("euler", 1):
-            # a warning, not an error: checkpoints saved with another default must still load and be overridden
+            # a warning, not an error: a sampler set on purpose (or saved by an older version, whose default was
+            # midpoint 2) must still load and be overridden
             warnings.warn(
                 f"`time_sampling`='zero' trains the velocity at t = 0 only, the one euler step; {self.solver} with "
                 f"num_inference_steps={self.num_inference_steps} evaluates it where it was never trained: sample "

@@ -258,6 +258,9 @@ class CotPolicy(PreTrainedPolicy):
             dataset_meta: LeRobot dataset metadata. When given (lerobot-train does) and no pretrained
                 checkpoint is being loaded, the condition coupler is loaded from the cache or fit on
                 that dataset. Without it the coupler stays unfitted until weights are loaded.
+            dataset_stats: (a keyword, as LeRobot's ``make_policy`` passes it; default ``dataset_meta.stats``)
+                the stats the student is normalised with, which a ``coupling="teacher"`` teacher's saved
+                normaliser must hold.
         """
         super().__init__(config)
         config.validate_features()
@@ -293,6 +296,8 @@ class CotPolicy(PreTrainedPolicy):
         # A fresh training run loads it here (so a bad teacher fails before training) and by default starts
         # from its weights; a resumed run loads it at its first training batch; evaluation never does.
         self.__dict__["_teacher"] = None
+        stats = kwargs.get("dataset_stats")
+        self.__dict__["_dataset_stats"] = stats if stats is not None else getattr(dataset_meta, "stats", None)
         if config.coupling == "teacher" and dataset_meta is not None and not loading:
             teacher = self.teacher()
             if config.teacher_init:
@@ -592,7 +597,11 @@ class CotPolicy(PreTrainedPolicy):
     def teacher(self) -> "CotPolicy":
         """The frozen teacher of ``coupling="teacher"`` (loaded once; see policy/teacher.py)."""
         if self.__dict__["_teacher"] is None:
-            self.__dict__["_teacher"] = load_teacher(self.config, type(self))
+            teacher = load_teacher(self.config, type(self), self.__dict__["_dataset_stats"])
+            # the sampler the pairs are made with, written down: the saved config and the Hub card name it
+            self.config.teacher_solver = teacher.config.solver
+            self.config.teacher_num_inference_steps = teacher.config.num_inference_steps
+            self.__dict__["_teacher"] = teacher
         return self.__dict__["_teacher"]
 
     def _init_from_teacher(self, teacher: "CotPolicy") -> None:
@@ -818,6 +827,8 @@ def card_section(config: CotConfig, train_cfg: Any | None = None) -> str:
     }
     lines = ["", "## COT Policy settings", "", "| setting | value |", "| --- | --- |"]
     lines += [f"| `{k}` | `{v}` |" for k, v in settings.items()]
+    if c.coupling == "teacher":
+        lines += ["", "## A student of a teacher", "", student_card_text(c)]
     repo = getattr(getattr(train_cfg, "dataset", None), "repo_id", None)
     lines += ["", (f"Trained on `{repo}`. " if repo else "") + "Package: `lerobot_policy_cot`."]
     out_dir = getattr(train_cfg, "output_dir", None) if train_cfg is not None else None
@@ -826,6 +837,21 @@ def card_section(config: CotConfig, train_cfg: Any | None = None) -> str:
         lines += ["", "## Measured evaluation", "", "| metric | value |", "| --- | --- |"]
         lines += [f"| {k} | {v} |" for k, v in metrics.items()]
     return "\n".join(lines) + "\n"
+
+
+def student_card_text(config: CotConfig) -> str:
+    """The card's paragraph for a ``coupling="teacher"`` student: its teacher, the teacher's sampler, and
+    the sampler to use (euler 1: what the student was trained to take)."""
+    c = config
+    if c.teacher_solver is not None and c.teacher_num_inference_steps is not None:
+        sampler = f"`{c.teacher_solver}` at {c.teacher_num_inference_steps} network evaluations"
+    else:  # a config whose teacher was never loaded (training fills these in)
+        sampler = "its own sampler"
+    why = ("it was trained for that one step only (`time_sampling=zero`); other samplers evaluate it where it "
+           "was never trained." if c.time_sampling == "zero" else "the teacher's pairs train it to take one step.")
+    return (f"Distilled from the teacher `{c.teacher_path}`, whose pairs were sampled with {sampler}. Sample this "
+            f"student at euler 1 (`--policy.solver=euler --policy.num_inference_steps=1`): {why} The teacher is "
+            "not needed to load or run it.")
 
 
 def add_card_section(card: Any, config: CotConfig, train_cfg: Any | None = None) -> Any:
