@@ -15,6 +15,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import tempfile
 import threading
 import time
 from contextlib import contextmanager
@@ -303,6 +304,7 @@ def serve_robot_client(tmp: Path, env: dict, ckpt: Path, log_name: str) -> None:
     """lerobot-cot-policy-server + lerobot-cot-robot-client on the simulated robot: 50 actions, then a
     SIGINT that the client must answer by stopping within 30 s (or the test fails, with its stacks)."""
     pytest.importorskip("grpc")
+    tmp = Path(tempfile.mkdtemp(prefix=f"{log_name}.", dir=tmp))  # a fresh robot log (it appends) per call
     log, client_out = tmp / log_name, tmp / f"{log_name}.client.log"
     cenv, stacks = client_env(tmp, env, log_name)
     with policy_server(tmp, env, log_name) as (port, _):
@@ -345,6 +347,7 @@ def test_robot_client_stops_within_10_s_of_each_of_20_sigints_at_random_delays(c
     the stacks of every thread."""
     pytest.importorskip("grpc")
     tmp, env, ckpt = checkpoint
+    tmp = Path(tempfile.mkdtemp(prefix="sigints.", dir=tmp))  # fresh robot logs (they append) per call
     runs, rng = 20, random.Random(0)
     cenv, stacks = client_env(tmp, env, "sigints")
     err = tmp / "sigints.client.log"
