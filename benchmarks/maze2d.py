@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 import threading
 from collections import Counter
@@ -51,6 +52,7 @@ from common import (
     write_json,
 )
 from pusht_cpu import _run
+from resumable_train import last_step
 
 from lerobot_cot.envs.maze2d.routes import MIXED, NONE, route_entropy
 
@@ -69,6 +71,7 @@ METHODS = {"independent": ["--policy.coupling=independent"], "cot": ["--policy.c
 BASE_NAMES = {"flow": "CFM", "shortcut": "CFM", "meanflow": "MeanFlow"}
 STUDENT_GRID = "euler:1"  # the regression trains the velocity at t = 0 only: the one euler step
 BASELINES = {"act": "maze2d_act.json", "diffusion": "maze2d_diffusion.json"}
+BUDGET_GRIDS = {"diffusion": "ddim:10", "act": "act:1"}  # --budget: the setting a budget is chosen at
 QUICK = {"act": ACT_QUICK, "diffusion": [*DP_QUICK, "--batch_size=8", "--policy.scheduler_warmup_steps=0"]}
 WON = "successful_route_counts"  # maze_eval's route histogram over the successful rollouts only
 UNSWUNG = "route_counts_without_overshoots"  # its histogram when a cell the path turns back from is no visit
@@ -250,6 +253,30 @@ def split_successful(result: dict) -> None:
     result[DERIVED] = "the recorded successes and route labels"
 
 
+def budget_table(points: list[tuple[tuple[str, int], int, dict]], demos: dict) -> tuple[list[dict], str]:
+    """Per (method, seed) and checkpoint step: success, the demonstrations' rarer route's share, route
+    entropy and steps to the goal, with the success gained since the previous checkpoint."""
+    rarer = min(_demonstrated_routes(demos), key=lambda r: demos["route_counts"][r])
+    rows, last = [], {}
+    for (method, seed), step, result in sorted(points, key=lambda x: (x[0], x[1])):
+        for r in result["results"]:
+            key = (method, seed, r["solver"], r["nfe_setting"])
+            gain = r["success_rate"] - last[key] if key in last else None
+            last[key] = r["success_rate"]
+            rows.append({"method": method, "seed": seed, "step": step, "setting": f"{r['solver']} {r['nfe_setting']}",
+                         "success_rate": r["success_rate"], "gain": gain, "second_route": _share(r, rarer),
+                         "route_entropy_bits": r.get("route_entropy_bits"), "steps_to_goal": r.get("steps_to_goal")})  # fmt: skip
+    lines = [f"second route: {rarer} (demonstrations {demos['route_counts'][rarer] / sum(demos['route_counts'].values()):.2f})", "",
+             "| method | seed | setting | step | success | gain | second route | entropy (bits) | steps to goal |",
+             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    for r in rows:
+        cells = [mean_sem_cell(r[k] if r[k] is not None else math.nan, math.nan, f, signed=k == "gain")
+                 for k, f in (("success_rate", "{:.2f}"), ("gain", "{:.2f}"), ("second_route", "{:.2f}"),
+                              ("route_entropy_bits", "{:.2f}"), ("steps_to_goal", "{:.0f}"))]  # fmt: skip
+        lines.append(f"| {r['method']} | {r['seed']} | {r['setting']} | {r['step']} | " + " | ".join(cells) + " |")
+    return rows, "\n".join(lines) + "\n"
+
+
 def _hist(counts: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in counts.items() if v)
 
@@ -271,6 +298,11 @@ def main() -> None:
     p.add_argument("--objective", default="flow", choices=("flow", "shortcut", "meanflow"))
     p.add_argument("--pair-with", type=Path, default=None,
                    help="a flow table's maze2d.json (same maze and evaluation): every method here minus its CFM runs")  # fmt: skip
+    p.add_argument("--save-freq", type=int, default=None,
+                   help="a checkpoint every N training steps (default: the last only); --budget evaluates each")
+    p.add_argument("--budget", action="store_true",
+                   help="evaluate every checkpoint (--save-freq) at --budget-grid and write budget.md / budget.json")
+    p.add_argument("--budget-grid", default=None, help="default: DDIM 10 for diffusion, ACT's pass, else --grid's first")
     p.add_argument("--parallel", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="4 demonstrations, 3 steps, 2 short rollouts, tiny network")
@@ -281,6 +313,10 @@ def main() -> None:
     if unknown := [m for m in methods if m not in METHODS]:
         p.error(f"--methods: unknown {unknown}; choose from {list(METHODS)}")
     seeds = [int(s) for s in a.seeds.split(",") if s]
+    if a.budget and not a.save_freq:
+        p.error("--budget evaluates the checkpoints that --save-freq keeps: give --save-freq")
+    if a.budget and "student" in methods:
+        p.error("--budget: a student's budget is its own --student-steps run, not a checkpoint of its teacher's")
     if a.student_steps < 1:
         p.error("--student-steps must be a positive number of steps")
     if a.objective != "flow" and (named := [m for m in methods if m in BASELINES]):
@@ -331,22 +367,30 @@ def main() -> None:
         out = a.work / "train" / name
         ckpt = out / "checkpoints" / "last" / "pretrained_model"
         baseline = method in BASELINES
-        if not ckpt.is_dir():
+        done = last_step(out)
+        log = a.work / "logs" / f"train_{out.name}.log"
+        if done is not None and done < own_steps:  # interrupted: LeRobot restores weights, optimiser, schedule, RNG
+            _run([sys.executable, "-m", "lerobot_cot.data.fast_data", f"--config_path={ckpt / 'train_config.json'}",
+                  "--resume=true", f"--steps={own_steps}"], log, a.threads, append=True)  # fmt: skip
+        elif done is None:
             if out.exists():
-                raise FileExistsError(f"{out} exists without a finished checkpoint; remove it to retrain")
+                shutil.rmtree(out)  # started but never reached its first checkpoint
             config = ROOT / "configs" / BASELINES.get(method, "maze2d_cot.json")
             own = (QUICK[method] if a.quick else []) if baseline else extra
             _run([sys.executable, "-m", "lerobot_cot.data.fast_data", f"--config_path={config}",
                   f"--dataset.repo_id=local/maze2d_{place}{'_envstate' if baseline else ''}", f"--dataset.root={folders[baseline]}",
-                  f"--output_dir={out}", f"--steps={own_steps}", f"--save_freq={own_steps}", f"--seed={seed}", f"--job_name=maze2d_{method}",
-                  *env_args, *METHODS[method], *teacher, *own], a.work / "logs" / f"train_{out.name}.log", a.threads)  # fmt: skip
+                  f"--output_dir={out}", f"--steps={own_steps}", f"--save_freq={min(a.save_freq or own_steps, own_steps)}",
+                  f"--seed={seed}", f"--job_name=maze2d_{method}",
+                  *env_args, *METHODS[method], *teacher, *own], log, a.threads)  # fmt: skip
         return ckpt
 
-    def evaluate(job: tuple[str, int], ckpt: Path) -> dict:
-        out = a.work / "eval" / f"{ckpt.parents[2].name}_e{a.eval_seed}_{a.rollouts}{'_spread' if a.spread_starts else ''}"
+    def evaluate(job: tuple[str, int], ckpt: Path, grid: str | None = None, tag: str = "") -> dict:
+        """maze_eval of ``ckpt`` (its method's grid, or ``grid``; ``tag`` names an earlier checkpoint's folder)."""
+        out = a.work / "eval" / f"{ckpt.parents[2].name}{tag}_e{a.eval_seed}_{a.rollouts}{'_spread' if a.spread_starts else ''}"
+        own = [] if job[0] in BASELINES else [f"--grid={STUDENT_GRID if job[0] == 'student' else a.grid}"]
         if not (out / "maze_eval.json").is_file():
             _run([sys.executable, "-m", "lerobot_cot.eval.maze_eval", str(ckpt), f"--out={out}", f"--labels={job[0]}_s{job[1]}",
-                  *([] if job[0] in BASELINES else [f"--grid={STUDENT_GRID if job[0] == 'student' else a.grid}"]), f"--rollouts={a.rollouts}", f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}",
+                  *([f"--grid={grid}"] if grid else own), f"--rollouts={a.rollouts}", f"--seed={a.eval_seed}", f"--batch-size={min(a.rollouts, 50)}",
                   "--env=maze2d", f"--maze={a.maze}", *([f"--start-cell={a.start_cell}"] if a.start_cell else []),
                   f"--demos={demos}", *(["--spread-starts"] if a.spread_starts else []), *eval_extra], a.work / "logs" / f"eval_{out.name}.log", a.threads)  # fmt: skip
         result = json.loads((out / "maze_eval.json").read_text())["checkpoints"][0]
@@ -361,6 +405,26 @@ def main() -> None:
     cfm_base = cfm_runs(a.pair_with, settings) if a.pair_with else None  # refused before anything trains
     recorded = recorded_runs(a.out / "maze2d.json", settings)
     todo = [(m, s) for m in methods for s in seeds if (m, s) not in recorded]
+    if a.budget:  # every checkpoint of every job, at one setting; the table is budget.md, not maze2d.md
+        jobs = [(m, s) for m in methods for s in seeds]
+        with ThreadPoolExecutor(a.parallel) as pool:
+            finals = list(pool.map(train, jobs))
+        points = [(job, ck / "pretrained_model", int(ck.name)) for job, final in zip(jobs, finals, strict=True)
+                  for ck in sorted(final.parents[1].iterdir()) if ck.name.isdigit()]  # fmt: skip
+        with ThreadPoolExecutor(a.parallel) as pool:
+            results = list(pool.map(lambda x: evaluate(x[0], x[1], a.budget_grid or BUDGET_GRIDS.get(x[0][0], a.grid.split(",")[0]),
+                                                       f"_at{x[2]}"), points))  # fmt: skip
+        demo_meta = json.loads((demos / "maze_demos.json").read_text())
+        rows, table = budget_table([(job, step, r) for (job, _, step), r in zip(points, results, strict=True)], demo_meta)
+        a.out.mkdir(parents=True, exist_ok=True)
+        command = hide_work("python benchmarks/maze2d.py " + " ".join(sys.argv[1:]), a.work)
+        header = (f"maze2d {a.maze}, start {a.start_cell or 'default'}: every checkpoint of a {steps}-step run "
+                  f"(one schedule over the {steps} steps), {a.rollouts} rollouts from env seed {a.eval_seed}"
+                  f"{' + i (spread starts)' if a.spread_starts else ''}\n\n")  # fmt: skip
+        (a.out / "budget.md").write_text(header + table)
+        write_json(a.out / "budget.json", {"command": command, **settings, "save_freq": a.save_freq, "rows": rows})
+        print(header + table)
+        return
     with ThreadPoolExecutor(a.parallel) as pool:
         ckpts = list(pool.map(train, todo))
         evals = dict(zip(todo, pool.map(evaluate, todo, ckpts), strict=True))

@@ -94,18 +94,40 @@ def teacher_of(args: list[str]) -> dict:
     return {"coupling": "teacher", "teacher": teacher, "teacher_steps": steps}
 
 
+def optimiser_of(ckpt: Path) -> dict:
+    """What a baseline's checkpoint trained with: LeRobot's policy preset, or the optimiser and scheduler
+    given instead (``--use_policy_training_preset=false``), and ACT's KL weight."""
+    cfg_path = ckpt / "train_config.json"
+    if not cfg_path.is_file():
+        return {}
+    cfg = json.loads(cfg_path.read_text())
+    opt, sched, policy = cfg.get("optimizer") or {}, cfg.get("scheduler"), cfg["policy"]
+    row = {"policy_training_preset": cfg.get("use_policy_training_preset", True),
+           "optimizer": opt.get("type"), "optimizer_lr": opt.get("lr"), "optimizer_weight_decay": opt.get("weight_decay"),
+           "scheduler": sched}  # fmt: skip
+    if "kl_weight" in policy:
+        row["kl_weight"] = policy["kl_weight"]
+    return row
+
+
 def coupling_of(args: list[str]) -> str:
     """The coupling a run's lerobot-train arguments set ('' when none does: the config's)."""
     return _last_arg(args, "coupling", "")
 
 
 def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads: int, quick: bool = False,
-          objective: str = "flow", coupling: str = "") -> dict:  # fmt: skip
-    out = work / "sweep" / name
+          objective: str = "flow", coupling: str = "", start_seed: int = 100_000, tag: str = "") -> dict:  # fmt: skip
+    """The run's sweep from env seed ``start_seed``. From the tables' 100000 a many-step setting (dopri5,
+    DDPM 100) gets 50 episodes; from any other range (held out) every setting gets ``episodes``. ``tag``
+    names another checkpoint's folder (``_at<step>``)."""
+    held_out = start_seed != 100_000
+    out = work / "sweep" / f"{name}{tag}{f'_from{start_seed}' if held_out else ''}"
     done = out / "nfe_sweep.json"
     if done.is_file():
         return load_results(done)["checkpoints"][0]
     grid, low_max, high = (DIFFUSION_GRID, 10, 50) if method == "diffusion" else (FLOW_GRID, 2, 50)
+    if held_out:
+        high = episodes
     if objective != "flow" or coupling == "teacher":  # a student: its few steps, not the teacher's dopri5
         grid, low_max = OBJECTIVE_GRID, 4
     if quick:
@@ -115,13 +137,14 @@ def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads
     cmd = [
         sys.executable, "-m", "lerobot_cot.eval.nfe_sweep", str(ckpt), f"--out={out}", f"--labels={name}",
         f"--grid={grid}", f"--episodes={episodes}", f"--episodes-high-nfe={min(high, episodes)}",
-        f"--low-nfe-max={low_max}", "--seed=100000", f"--batch-size={min(50, episodes)}",
+        f"--low-nfe-max={low_max}", f"--seed={start_seed}", f"--batch-size={min(50, episodes)}",
     ] + (["--episode-length=20"] if quick else [])  # fmt: skip
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    with open(work / "logs" / f"sweep_{name}.log", "a") as f:
+    log = work / "logs" / f"sweep_{out.name}.log"
+    with open(log, "a") as f:
         rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=ROOT).returncode
     if rc != 0:
-        raise RuntimeError(f"sweep of {name} failed ({rc}); see {work / 'logs' / f'sweep_{name}.log'}")
+        raise RuntimeError(f"sweep of {out.name} failed ({rc}); see {log}")
     return load_results(done)["checkpoints"][0]
 
 
@@ -374,6 +397,10 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--save-freq", type=int, default=2000)
     p.add_argument("--dataset-root", type=Path, default=None, help="default: <work>/datasets/pusht_cchi_90")
+    p.add_argument("--heldout-seed", type=int, default=None,
+                   help="also sweep each run from this env seed (200000: held out), --episodes for every setting")
+    p.add_argument("--every-checkpoint", action="store_true",
+                   help="also sweep every saved checkpoint (a budget curve), from env seed 100000")
     p.add_argument("--quick", action="store_true", help="tiny network, 3 steps, 2 short episodes (a test)")
     p.add_argument("--report-only", action="store_true", help="write --out from the finished runs, train nothing")
     p.add_argument("--out", type=Path, default=None)
@@ -404,13 +431,39 @@ def main() -> None:
         args = extras.get(f"{method}:{variant}" if variant else method, [])
         return args if seed is None else [x.replace("{seed}", str(seed)) for x in args]
 
-    def record(job: tuple[str, str, str, int], extra: list[str], ckpt: Path, result: dict, quick: bool = False) -> dict:
-        """One run's row of runs.json (a training run or a report read back from the work folder)."""
+    def record(job: tuple[str, str, str, int], extra: list[str], ckpt: Path, result: dict, quick: bool = False,
+               more: dict | None = None) -> dict:  # fmt: skip
+        """One run's row of runs.json (a training run or a report read back from the work folder); ``more``:
+        its held-out sweep and its checkpoints' sweeps."""
         name, method, variant, seed = job
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                **({"objective": objective_of(extra)} if method not in NOT_FLOWS else {}), "command": job_command(method, variant, seed, a.steps, variant_args(method, variant), quick),
+                **({"objective": objective_of(extra)} if method not in NOT_FLOWS else optimiser_of(ckpt)), "command": job_command(method, variant, seed, a.steps, variant_args(method, variant), quick),
                 **teacher_of(extra), "extra": extra, "checkpoint": repo_path(ckpt), "coupling_stats":
-                coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result}  # fmt: skip
+                coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result, **(more or {})}  # fmt: skip
+
+    def more_sweeps(job: tuple[str, str, str, int], ckpt: Path, extra: list[str], last: dict,
+                    report_only: bool = False) -> dict:  # fmt: skip
+        """The held-out sweep (``heldout_sweep``, with its ``start_seed``) and the sweeps of the earlier
+        checkpoints (``checkpoint_sweeps`` by step; the last one is ``last``, the run's sweep), as asked for;
+        ``report_only``: only those on disk."""
+        name, method, _, _ = job
+        more: dict = {}
+
+        def one(path: Path, start_seed: int = 100_000, tag: str = "") -> dict | None:
+            held_out = start_seed != 100_000
+            done = a.work / "sweep" / f"{name}{tag}{f'_from{start_seed}' if held_out else ''}" / "nfe_sweep.json"
+            if report_only:
+                return load_results(done)["checkpoints"][0] if done.is_file() else None
+            return sweep(a.work, name, method, path, a.episodes, a.threads, a.quick, objective_of(extra), coupling_of(extra),
+                         start_seed, tag)  # fmt: skip
+
+        if a.heldout_seed is not None and (r := one(ckpt, a.heldout_seed)) is not None:
+            more["heldout_sweep"] = {"start_seed": a.heldout_seed, **r}
+        if a.every_checkpoint:
+            steps = sorted(int(c.name) for c in ckpt.parents[1].iterdir() if c.name.isdigit())
+            found = {str(k): r for k in steps[:-1] if (r := one(ckpt.parents[1] / f"{k:06d}" / "pretrained_model", tag=f"_at{k}"))}
+            more["checkpoint_sweeps"] = {**found, str(steps[-1]): last} if steps else found
+        return more
 
     def run(job: tuple[str, str, str, int]) -> dict:
         name, method, variant, seed = job
@@ -422,9 +475,10 @@ def main() -> None:
             print(f"trained {name} ({last_step(a.work / 'train' / name)} steps)", flush=True)
         result = sweep(a.work, name, method, ckpt, a.episodes, a.threads, a.quick, objective_of(extra),
                        coupling_of(extra))
+        more = more_sweeps(job, ckpt, extra, result)
         with lock:
             print(f"swept {name}", flush=True)
-        return record(job, extra, ckpt, result, a.quick)
+        return record(job, extra, ckpt, result, a.quick, more)
 
     if a.report_only:  # read what is on disk; never train, resume or convert
         runs = []
@@ -434,7 +488,8 @@ def main() -> None:
             if done.is_file() and last_step(a.work / "train" / name) == a.steps:
                 extra = [f"--seed={seed}", *variant_args(method, variant, seed)]
                 ckpt = last_checkpoint(a.work, name)
-                runs.append(record(job, extra, ckpt, load_results(done)["checkpoints"][0]))
+                result = load_results(done)["checkpoints"][0]
+                runs.append(record(job, extra, ckpt, result, more=more_sweeps(job, ckpt, extra, result, report_only=True)))
     else:
         with ThreadPoolExecutor(a.parallel) as pool:
             runs = list(pool.map(run, jobs))
@@ -448,7 +503,16 @@ def main() -> None:
                 r.setdefault("objective", "flow")
         for r in runs:  # the work folder lies outside the repository: name it, not the machine's path
             r["checkpoint"] = hide_work(r["checkpoint"], a.work)
-            r["sweep"]["path"] = hide_work(str(r["sweep"]["path"]), a.work)
+            for x in [r["sweep"], r.get("heldout_sweep", {}), *r.get("checkpoint_sweeps", {}).values()]:
+                if "path" in x:
+                    x["path"] = hide_work(str(x["path"]), a.work)
+        if a.report_only:  # a report keeps what an earlier write recorded and this work folder lacks
+            for r in runs:
+                old_row = next((x for x in (json.loads(old.read_text())["runs"] if old.is_file() else [])
+                                if x["name"] == r["name"]), {})  # fmt: skip
+                for key in ("heldout_sweep", "checkpoint_sweeps"):
+                    if key in old_row and key not in r:
+                        r[key] = old_row[key]
         everything = kept + runs
         write_json(old, {"command": "python benchmarks/pusht_evidence.py --work <work> --steps <steps> "
                          "(each run's own in its 'command')", "runs": everything}, indent=1)  # fmt: skip

@@ -177,6 +177,16 @@ def test_pusht_evidence_quick_trains_sweeps_and_skips_finished_work(tmp_path):
     _, out = run(*args, timeout=900)  # everything is on disk: nothing retrains or re-sweeps
     assert {p.name: p.stat().st_mtime for p in (tmp_path / "work" / "logs").iterdir()} == logs
     assert "trained independent_s1 (3 steps)" in out
+    # a baseline's row records its optimiser (LeRobot's ACT preset: AdamW lr 1e-5, no schedule); the held-out
+    # sweep runs from its own env seeds, and every checkpoint's sweep reuses the run's own for the last one
+    assert (act["policy_training_preset"], act["optimizer"], act["optimizer_lr"], act["scheduler"], act["kl_weight"]) == (
+        True, "adamw", 1e-5, None, 10.0)
+    run(*args[:-2], "--jobs", "act:s1", "--heldout-seed", "200000", "--every-checkpoint", "--out", str(tmp_path / "out"),
+        timeout=900)  # fmt: skip
+    act = next(r for r in json.loads((tmp_path / "out" / "runs.json").read_text())["runs"] if r["name"] == "act_s1")
+    assert act["heldout_sweep"]["start_seed"] == 200000 and act["sweep"]["start_seed"] == 100000
+    assert act["heldout_sweep"]["results"][0]["n_episodes"] == 2
+    assert act["checkpoint_sweeps"] == {"3": act["sweep"]}
 
 
 def test_rtc_guidance_random_reproduces_the_prefix(tmp_path):
@@ -217,19 +227,31 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
     stamp = {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
     run(*args(), timeout=900)  # everything is reused
     assert stamp and stamp == {p: p.stat().st_mtime for p in (tmp_path / "w" / "train").rglob("model.safetensors")}
-    # a new machine: empty work folder, the committed report in --out; its recorded runs are not retrained,
-    # and a call naming one seed keeps the other's recorded run in the table
-    run(*args(seeds="2", work="w2"), timeout=900)
-    assert not (tmp_path / "w2" / "train").exists()
+    # a new machine: empty work folder, the committed report in --out. A call naming one seed keeps the other's
+    # recorded run in the table, and its recorded runs are neither retrained nor evaluated again. The one-step
+    # student (same call) trains its seed's CFM teacher there first, since the table records that run but this
+    # work folder lacks its checkpoint, then regresses onto that teacher's euler 5
+    run(*args(seeds="2", work="w2"), "--methods", "independent,student", timeout=900)
+    assert sorted(x.name for x in (tmp_path / "w2" / "train").iterdir()) == [
+        "medium_default_independent_s2_3", "medium_default_student_s2_3_teacher3"]
+    assert [x.name for x in (tmp_path / "w2" / "eval").iterdir()] == ["medium_default_student_s2_3_teacher3_e0_2"]
     again = json.loads((tmp_path / "out" / "maze2d.json").read_text())
-    assert again["rows"] == report["rows"] and again["runs"] == report["runs"]
+    assert again["rows"][:2] == report["rows"]
+    assert {k: v for k, v in again["runs"].items() if k.startswith("independent")} == report["runs"]
+    student = again["runs"]["student_s2"]
+    assert student["student_steps"] == 3 and [(r["solver"], r["nfe_per_chunk"]) for r in student["results"]] == [("euler", 1.0)]
+    config = json.loads((tmp_path / "w2" / "train" / "medium_default_student_s2_3_teacher3" / "checkpoints" / "last"
+                         / "pretrained_model" / "config.json").read_text())  # fmt: skip
+    teacher = tmp_path / "w2" / "train" / "medium_default_independent_s2_3" / "checkpoints" / "last" / "pretrained_model"
+    assert (config["coupling"], config["teacher_path"], config["teacher_num_inference_steps"]) == ("teacher", str(teacher), 5)
+    assert ("student", "euler 1", [2]) in [(p["method"], p["setting"], p["seeds"]) for p in again["minus_independent"]]
     # LeRobot's ACT and Diffusion Policy join the table: their own configs, demonstrations with the state's
     # env-state copy, their own settings (the network calls counted, not assumed), each paired with CFM's
     # first setting on the seed both have
     run(*args(seeds="1"), "--methods", "act,diffusion", timeout=900)
     report = json.loads((tmp_path / "out" / "maze2d.json").read_text())
-    assert sorted(report["runs"]) == ["act_s1", "diffusion_s1", "independent_s1", "independent_s2"]
-    assert [(r["method"], r["setting"], r["seeds"]) for r in report["rows"]][-3:] == [
+    assert sorted(report["runs"]) == ["act_s1", "diffusion_s1", "independent_s1", "independent_s2", "student_s2"]
+    assert [(r["method"], r["setting"], r["seeds"]) for r in report["rows"] if r["method"] in ("act", "diffusion")] == [
         ("act", "act 1", 1), ("diffusion", "ddim 10", 1), ("diffusion", "ddpm 100", 1)
     ]
     assert (tmp_path / "w" / "demos_medium_default_4_envstate").is_dir()
@@ -237,21 +259,10 @@ def test_maze2d_quick_averages_over_seeds_and_reuses_finished_work(tmp_path):
         run_ = report["runs"][name]
         assert run_["policy_type"] == kind and [r["nfe_per_chunk"] for r in run_["results"]] == calls
         assert all(len(r["route_labels"]) == 2 for r in run_["results"])
-    assert [(p["method"], p["setting"], p["seeds"]) for p in report["minus_independent"]] == [
+    assert [(p["method"], p["setting"], p["seeds"]) for p in report["minus_independent"] if p["method"] != "student"] == [
         ("act", "act 1 − CFM euler 1", [1]), ("diffusion", "ddim 10 − CFM euler 1", [1]),
         ("diffusion", "ddpm 100 − CFM euler 1", [1]),
     ]
-    # the one-step student on a new machine: it trains its seed's CFM teacher first (recorded in the
-    # table, but its checkpoint is not in this work folder), then regresses onto that teacher's euler 5
-    run(*args(seeds="2", work="w3"), "--methods", "student", timeout=900)
-    report = json.loads((tmp_path / "out" / "maze2d.json").read_text())
-    student = report["runs"]["student_s2"]
-    assert student["student_steps"] == 3 and [(r["solver"], r["nfe_per_chunk"]) for r in student["results"]] == [("euler", 1.0)]
-    config = json.loads((tmp_path / "w3" / "train" / "medium_default_student_s2_3_teacher3" / "checkpoints" / "last"
-                         / "pretrained_model" / "config.json").read_text())  # fmt: skip
-    teacher = tmp_path / "w3" / "train" / "medium_default_independent_s2_3" / "checkpoints" / "last" / "pretrained_model"
-    assert (config["coupling"], config["teacher_path"], config["teacher_num_inference_steps"]) == ("teacher", str(teacher), 5)
-    assert ("student", "euler 1", [2]) in [(p["method"], p["setting"], p["seeds"]) for p in report["minus_independent"]]
 
 
 def test_maze_seeds_means_over_training_seeds_and_pairs_cot_with_cfm(tmp_path):

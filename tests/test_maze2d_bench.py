@@ -175,3 +175,18 @@ def test_runs_recorded_before_the_column_get_their_successful_split_from_their_l
     wrong = {**old["results"][0], "route_labels": [1, 1, 1, 1, 0, 0, 0, -2, -1, -1]}
     maze2d.split_successful(wrong)
     assert maze2d.WON not in wrong
+
+
+def test_the_budget_table_gives_each_checkpoints_gain_since_the_last_and_the_rarer_routes_share():
+    def at(success: float, a: int, b: int) -> dict:
+        return {"results": [{**_run(success, 400, a, b)["results"][0], "solver": "ddim", "nfe_setting": 10}]}
+
+    # out of order on purpose: the table sorts by seed, then step
+    points = [(("diffusion", 1000), 4000, at(0.6, 6, 3)), (("diffusion", 1000), 2000, at(0.4, 8, 1)),
+              (("diffusion", 2000), 2000, at(0.9, 5, 5))]  # fmt: skip
+    rows, table = maze2d.budget_table(points, DEMOS)
+    assert [(r["seed"], r["step"]) for r in rows] == [(1000, 2000), (1000, 4000), (2000, 2000)]
+    assert rows[0]["gain"] is None and math.isclose(rows[1]["gain"], 0.2) and rows[2]["gain"] is None  # per seed
+    assert math.isclose(rows[1]["second_route"], 0.3)  # via B, the demonstrations' rarer route (40 of 100)
+    assert "second route: via B (demonstrations 0.40)" in table
+    assert "| diffusion | 1000 | ddim 10 | 4000 | 0.60 | +0.20 | 0.30 |" in table
