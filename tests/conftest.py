@@ -68,3 +68,34 @@ def pytest_collection_modifyitems(config, items):
         module = item.module.__name__.rpartition(".")[2]
         if module in ONE_WORKER_MODULES:
             item.add_marker(pytest.mark.xdist_group(module))
+
+
+# CI (CI=true: .ci/run, through tests/run.sh) installs every extra and FFmpeg, creates the policy-only venv
+# and has ../shared/data. There a skip for one of those being missing means the environment is broken, not
+# that the test does not apply: it fails. Anywhere else it stays a skip.
+MISSING_IN_CI = ("could not import", "needs ../shared/data", "needs the policy-only venv", "torchcodec does not load")
+
+
+def _skip_reason(report) -> str:
+    return str(report.longrepr[2]) if isinstance(report.longrepr, tuple) else str(report.longrepr)
+
+
+def _fail_skip_in_ci(report) -> None:
+    if os.environ.get("CI") != "true" or not report.skipped or hasattr(report, "wasxfail"):
+        return
+    reason = _skip_reason(report)
+    if any(p in reason for p in MISSING_IN_CI):
+        report.outcome = "failed"
+        report.longrepr = f"skipped in CI, where nothing it needs may be missing: {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_skip_in_ci(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):  # a module-level importorskip skips the whole module here
+    outcome = yield
+    _fail_skip_in_ci(outcome.get_result())
