@@ -12,6 +12,7 @@ The image-encoder share is the time of the observation encoding alone over the c
 Usage:
     python benchmarks/latency.py --quick                  # a test runs this: small U-Net, 1 repeat
     python benchmarks/latency.py --sizes small,paper --out benchmarks/results/latency
+    python benchmarks/latency.py --sizes small --obs state --batches 1 --student-dims '32,64,128;16,32,64'
 """
 
 from __future__ import annotations
@@ -50,10 +51,12 @@ def features(images: bool) -> tuple[dict, dict]:
     return inputs, {"action": PolicyFeature(type=FeatureType.ACTION, shape=(2,))}
 
 
-def make_cot(size: str, images: bool, solver: str, nfe: int) -> CotPolicy:
+def make_cot(size: str, images: bool, solver: str, nfe: int, down_dims: tuple[int, ...] | None = None) -> CotPolicy:
+    """A cot policy of ``size`` (``down_dims``: another U-Net width, a smaller student's)."""
     inputs, outputs = features(images)
+    dims = SIZES[size] if down_dims is None else {**SIZES[size], "down_dims": down_dims}
     cfg = CotConfig(device="cpu", input_features=inputs, output_features=outputs, coupling="independent",
-                    solver=solver, num_inference_steps=nfe, **SIZES[size])  # fmt: skip
+                    solver=solver, num_inference_steps=nfe, **dims)  # fmt: skip
     return CotPolicy(cfg).eval()
 
 
@@ -107,12 +110,13 @@ def encode_time(policy: CotPolicy, batch: dict) -> float:
 
 
 def measure(size: str, images: bool, batch_size: int, repeats: int, dp_repeats: int, act: bool = True,
-            quick: bool = False) -> dict:  # fmt: skip
+            quick: bool = False, student_dims: tuple[tuple[int, ...], ...] = ()) -> dict:  # fmt: skip
     torch.manual_seed(0)
     contenders = {f"cot {s} NFE {n}": make_cot(size, images, s, n) for s, n in COT_SETTINGS}
     contenders.update({f"diffusion {s} {n} steps": make_dp(size, images, s, n) for s, n in DP_SETTINGS})
-    if act:  # ACT's size is its own, not the U-Net's: timed with the small rows only
+    if act:  # ACT's size is its own, not the U-Net's: timed with the small rows only, beside smaller students
         contenders.update({name: make_act(images, d, f, quick) for name, (d, f) in ACT_SIZES.items()})
+        contenders.update({f"cot euler NFE 1, U-Net {d}": make_cot(size, images, "euler", 1, d) for d in student_dims})
     batch = obs_batch(batch_size, images)
     last = {k: v[:, -1] for k, v in batch.items()}  # ACT reads one observation (n_obs_steps = 1)
 
@@ -139,7 +143,8 @@ def measure(size: str, images: bool, batch_size: int, repeats: int, dp_repeats: 
     n_params = sum(p.numel() for p in cot_ref.model.parameters())
     return {
         "size": size, "images": images, "batch": batch_size, "params_cot": n_params,
-        "params": {k: sum(q.numel() for q in p.parameters()) for k, p in contenders.items() if k.startswith("act")},
+        "params": {k: sum(q.numel() for q in p.parameters()) for k, p in contenders.items() if k.startswith("act")}
+        | {k: sum(q.numel() for q in p.model.parameters()) for k, p in contenders.items() if "U-Net (" in k},
         "median_s": med, "n": {k: len(v) for k, v in times.items()},
         "encode_s": statistics.median(enc),
         "encoder_share_midpoint2": statistics.median(enc) / med["cot midpoint NFE 2"],
@@ -152,7 +157,7 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         ddpm, ddim = r["median_s"]["diffusion DDPM 100 steps"], r["median_s"]["diffusion DDIM 10 steps"]
         for name, t in r["median_s"].items():
-            own = f", {r['params'][name] / 1e6:.2f}M" if name.startswith("act") else ""  # not the U-Net's size
+            own = f", {r['params'][name] / 1e6:.2f}M" if name in r["params"] else ""  # not the U-Net's size
             out.append(
                 f"| {r['size']} ({r['params_cot'] / 1e6:.1f}M) | {'image+state' if r['images'] else 'state'} "
                 f"| {r['batch']} | {name} (n={r['n'][name]}{own}) | {t * 1e3:.1f} ms | {ddpm / t:.1f}x | {ddim / t:.1f}x |"
@@ -173,8 +178,11 @@ def main() -> None:
     p.add_argument("--obs", default="state,image")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--dp-repeats", type=int, default=3, help="repeats of the slow DDPM-100 contender")
+    p.add_argument("--student-dims", default="",
+                   help="U-Net widths of smaller students, timed at euler 1 beside ACT: '32,64,128;16,32,64'")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
+    student_dims = tuple(tuple(int(x) for x in d.split(",")) for d in a.student_dims.split(";") if d)
     if a.quick:
         SIZES["small"] = dict(TINY_NET)
         a.sizes, a.batches, a.obs, a.repeats, a.dp_repeats = "small", "1", "state", 1, 1
@@ -185,7 +193,8 @@ def main() -> None:
                 continue  # the paper-sized network is timed on images + state only (its slowest case)
             for bs in (int(b) for b in a.batches.split(",")):
                 dp_repeats = 1 if (size == "paper" and bs > 1) else a.dp_repeats
-                rows.append(measure(size, obs == "image", bs, a.repeats, dp_repeats, size == "small", a.quick))
+                rows.append(measure(size, obs == "image", bs, a.repeats, dp_repeats, size == "small", a.quick,
+                                    student_dims if size == "small" else ()))  # fmt: skip
                 print(json.dumps(rows[-1]), flush=True)
     save_report(rows, table(rows), a.out, "latency")
 

@@ -23,12 +23,13 @@ def run(script, *args, timeout=600):
 
 
 def test_latency_quick():
-    rows, out = run("latency.py", "--quick")
+    rows, out = run("latency.py", "--quick", "--student-dims", "8,16")
     (row,) = rows
     med = row["median_s"]
     assert set(med) == {"cot euler NFE 1", "cot midpoint NFE 2", "cot midpoint NFE 4", "diffusion DDPM 100 steps",
-                        "diffusion DDIM 10 steps", "act 128/512", "act default 512/3200"}  # fmt: skip
+                        "diffusion DDIM 10 steps", "act 128/512", "act default 512/3200", "cot euler NFE 1, U-Net (8, 16)"}  # fmt: skip
     assert row["params"]["act default 512/3200"] > row["params"]["act 128/512"] > 0
+    assert 0 < row["params"]["cot euler NFE 1, U-Net (8, 16)"] < row["params_cot"]  # the narrower student's own U-Net
     # timings are reported, never compared here (a busy machine reorders them): finite and positive
     assert all(math.isfinite(v) and v > 0 for v in med.values())
     assert "DDPM 100 / this" in out
