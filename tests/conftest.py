@@ -70,9 +70,10 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.xdist_group(module))
 
 
-# CI (CI=true: .ci/run, through tests/run.sh) installs every extra and FFmpeg, creates the policy-only venv
-# and has ../shared/data. There a skip for one of those being missing means the environment is broken, not
-# that the test does not apply: it fails. Anywhere else it stays a skip.
+# CI (CI=true, which .ci/run sets) installs every extra and FFmpeg, creates the policy-only venv and has
+# ../shared/data. There a skip for one of those being missing means the environment is broken, not that the
+# test does not apply: it fails. Anywhere else it stays a skip. A module-level importorskip fails at
+# collection, which stops the whole run: in CI that is a broken environment too.
 MISSING_IN_CI = ("could not import", "needs ../shared/data", "needs the policy-only venv", "torchcodec does not load")
 
 

@@ -36,3 +36,9 @@ def test_a_skip_for_something_missing_fails_in_ci_and_stays_a_skip_elsewhere(tmp
     code, counts = outcome(ci=True)
     assert code != 0 and counts.get("failed", 0) + counts.get("error", 0) == 3 and counts["skipped"] == 1, counts
     assert outcome(ci=False) == (0, {"skipped": 4})
+    # a module-level importorskip skips at collection: in CI that fails (and stops the run), elsewhere it skips
+    (tmp_path / "test_needs.py").write_text("import pytest\n\npytest.importorskip('not_a_module_of_this_project')\n\n"
+                                             "def test_any():\n    pass\n")  # fmt: skip
+    code, counts = outcome(ci=True)
+    assert code != 0 and counts.get("error") == 1, counts
+    assert outcome(ci=False) == (5, {"skipped": 1})  # pytest's 5: no test collected, the module skipped

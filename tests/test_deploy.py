@@ -376,14 +376,19 @@ def test_robot_client_stops_within_10_s_of_each_of_20_sigints_at_random_delays(c
                 loop.send_signal(signal.SIGINT)
                 marker = next_marker(10.0)
                 while marker is not None and marker.startswith("start"):
-                    marker = next_marker(10.0 - (time.monotonic() - sent))
+                    marker = next_marker(max(0.0, 10.0 - (time.monotonic() - sent)))
+                if marker is None and loop.poll() is not None:
+                    pytest.fail(f"run {i}: the loop exited ({loop.returncode}) after a SIGINT:\n{tail(err)}")
                 if marker is None:
                     pytest.fail(f"run {i}: no stop within 10 s of a SIGINT {delay:.2f} s after its 3rd action. "
                                 f"Stacks:\n{stacks_and_kill(loop, stacks)}\noutput:\n{tail(err)}")  # fmt: skip
                 assert marker == f"stopped {i}", f"run {i}: {marker!r} (a KeyboardInterrupt left the client):\n{tail(err)}"
                 stopped_in.append(time.monotonic() - sent)
                 robot_log(log)  # the robot was disconnected: its summary is there
-            assert loop.wait(timeout=30) == 0, tail(err)
+            try:
+                assert loop.wait(timeout=30) == 0, tail(err)
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"the loop did not exit after its last run. Stacks:\n{stacks_and_kill(loop, stacks)}")
         finally:
             if loop.poll() is None:
                 loop.kill()

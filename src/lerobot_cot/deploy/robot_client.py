@@ -7,11 +7,12 @@ it leaves one of gRPC's channel locks held. The receiver thread then waits for t
 client hangs in ``action_receiver_thread.join()``.
 
 This command runs LeRobot's own client, with exactly its arguments, and changes one thing. From a
-successful handshake on, the first SIGINT sets the client's ``shutdown_event``, the flag both of its
-loops check. Both loops then finish their tick, and the client stops as LeRobot's does: robot
+successful handshake on, the first SIGINT stops the client's loops: the handler sets a plain flag that
+``running`` (what both loops check) reads beside ``shutdown_event``, and the control loop then sets
+``shutdown_event`` itself. Both loops finish their tick, and the client stops as LeRobot's does: robot
 disconnected, channel closed, receiver joined. A second SIGINT interrupts at once, as LeRobot's client
-does. Before the handshake (connecting the robot, reaching the server), SIGINT behaves as before.
-LeRobot's code is not edited::
+does. Before the handshake (connecting the robot, reaching the server), and in a process that ignores
+SIGINT, SIGINT behaves as before. LeRobot's code is not edited::
 
     lerobot-cot-robot-client --server_address=127.0.0.1:8080 --robot.type=cot_sim_pointmaze \\
         --policy_type=cot --pretrained_name_or_path=<checkpoint> --actions_per_chunk=8 --policy_device=cpu
@@ -39,18 +40,23 @@ def graceful_client_class(base: type) -> type:
         _previous_sigint: Any = None
         _installed: Any = None
 
+        @property
+        def running(self) -> bool:
+            # the handler's flag, read without a lock, beside LeRobot's event (what both loops check)
+            return not self.stopped_by_signal and super().running
+
         def start(self) -> bool:
             started = super().start()  # clears shutdown_event: install the handler only after it
-            if started and threading.current_thread() is threading.main_thread():  # signals reach it only
-                self._previous_sigint = signal.getsignal(signal.SIGINT)
+            previous = signal.getsignal(signal.SIGINT)
+            # signals reach the main thread only; a process that ignores SIGINT keeps ignoring it
+            if started and threading.current_thread() is threading.main_thread() and previous is not signal.SIG_IGN:
+                self._previous_sigint = signal.default_int_handler if previous is None else previous  # None: set in C
 
                 def request_stop(_signum: int, _frame: Any) -> None:
-                    # Nothing that raises or writes here: a write from a handler can collide with the write
-                    # it interrupted. Event.set takes only the event's own lock, which the main thread holds
-                    # only inside the event's methods, and the loops read it with the lock-free is_set().
-                    self._restore_sigint()  # a second Ctrl-C interrupts at once, as LeRobot's client does
+                    # A plain attribute, then the old handler back: no lock (Event.set takes one the main
+                    # thread may hold), no write (it may collide with the write it interrupted), no raise.
                     self.stopped_by_signal = True
-                    self.shutdown_event.set()
+                    self._restore_sigint()  # a second Ctrl-C interrupts at once, as LeRobot's client does
 
                 self._installed = request_stop
                 signal.signal(signal.SIGINT, request_stop)
@@ -65,7 +71,8 @@ def graceful_client_class(base: type) -> type:
             try:
                 return super().control_loop(task, verbose)
             finally:
-                if self.stopped_by_signal:
+                if self.stopped_by_signal:  # out of the handler now: LeRobot's own stop flag, set as it sets it
+                    self.shutdown_event.set()
                     self.logger.info("SIGINT: control loop stopped; disconnecting the robot (Ctrl-C again to interrupt)")
 
         def stop(self) -> None:
