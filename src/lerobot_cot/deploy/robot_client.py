@@ -33,7 +33,8 @@ PROG = "lerobot-cot-robot-client"
 
 
 def graceful_client_class(base: type) -> type:
-    """A subclass of LeRobot's ``RobotClient`` (``base``) whose first SIGINT sets its shutdown event."""
+    """A subclass of LeRobot's ``RobotClient`` (``base``) whose first SIGINT stops its loops, after which the
+    control loop sets its ``shutdown_event``."""
 
     class GracefulRobotClient(base):
         stopped_by_signal = False
