@@ -115,13 +115,18 @@ def coupling_of(args: list[str]) -> str:
     return _last_arg(args, "coupling", "")
 
 
+def sweep_dir(work: Path, name: str, start_seed: int = 100_000, tag: str = "") -> Path:
+    """Where a run's sweep from env seed ``start_seed`` goes (``tag``: another checkpoint's, ``_at<step>``)."""
+    return work / "sweep" / f"{name}{tag}{f'_from{start_seed}' if start_seed != 100_000 else ''}"
+
+
 def sweep(work: Path, name: str, method: str, ckpt: Path, episodes: int, threads: int, quick: bool = False,
           objective: str = "flow", coupling: str = "", start_seed: int = 100_000, tag: str = "") -> dict:  # fmt: skip
     """The run's sweep from env seed ``start_seed``. From the tables' 100000 a many-step setting (dopri5,
     DDPM 100) gets 50 episodes; from any other range (held out) every setting gets ``episodes``. ``tag``
     names another checkpoint's folder (``_at<step>``)."""
     held_out = start_seed != 100_000
-    out = work / "sweep" / f"{name}{tag}{f'_from{start_seed}' if held_out else ''}"
+    out = sweep_dir(work, name, start_seed, tag)
     done = out / "nfe_sweep.json"
     if done.is_file():
         return load_results(done)["checkpoints"][0]
@@ -450,8 +455,7 @@ def main() -> None:
         more: dict = {}
 
         def one(path: Path, start_seed: int = 100_000, tag: str = "") -> dict | None:
-            held_out = start_seed != 100_000
-            done = a.work / "sweep" / f"{name}{tag}{f'_from{start_seed}' if held_out else ''}" / "nfe_sweep.json"
+            done = sweep_dir(a.work, name, start_seed, tag) / "nfe_sweep.json"
             if report_only:
                 return load_results(done)["checkpoints"][0] if done.is_file() else None
             return sweep(a.work, name, method, path, a.episodes, a.threads, a.quick, objective_of(extra), coupling_of(extra),
@@ -496,8 +500,8 @@ def main() -> None:
     if a.out:
         a.out.mkdir(parents=True, exist_ok=True)
         old = a.out / "runs.json"
-        kept = [r for r in (json.loads(old.read_text())["runs"] if old.is_file() else [])
-                if r["name"] not in {x["name"] for x in runs}]  # fmt: skip
+        recorded = json.loads(old.read_text())["runs"] if old.is_file() else []
+        kept = [r for r in recorded if r["name"] not in {x["name"] for x in runs}]
         for r in kept:  # rows from before the objective axis trained the flow objective
             if r["method"] not in NOT_FLOWS:
                 r.setdefault("objective", "flow")
@@ -507,9 +511,9 @@ def main() -> None:
                 if "path" in x:
                     x["path"] = hide_work(str(x["path"]), a.work)
         if a.report_only:  # a report keeps what an earlier write recorded and this work folder lacks
+            by_name = {x["name"]: x for x in recorded}
             for r in runs:
-                old_row = next((x for x in (json.loads(old.read_text())["runs"] if old.is_file() else [])
-                                if x["name"] == r["name"]), {})  # fmt: skip
+                old_row = by_name.get(r["name"], {})
                 for key in ("heldout_sweep", "checkpoint_sweeps"):
                     if key in old_row and key not in r:
                         r[key] = old_row[key]

@@ -31,8 +31,13 @@ MODE_STATS = {"MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUANTILES
               "QUANTILE10": ("q10", "q90")}  # fmt: skip
 
 
+def _type_name(feature: Any) -> str:
+    """A feature's type as its name ("STATE"), whether it holds the enum or the string."""
+    return str(getattr(feature.type, "name", feature.type))
+
+
 def _features(features: dict | None) -> dict[str, tuple[str, tuple[int, ...]]]:
-    return {k: (str(getattr(f.type, "name", f.type)), tuple(f.shape)) for k, f in (features or {}).items()}
+    return {k: (_type_name(f), tuple(f.shape)) for k, f in (features or {}).items()}
 
 
 def _mode(mapping: dict, feature_type: str) -> str:
@@ -77,7 +82,7 @@ def _check_normalisation(student: CotConfig, teacher: Any, where: str, student_s
     """Refuse (one line, naming the field) a teacher that normalises the student's features another way."""
     features = {**(student.input_features or {}), **(student.output_features or {})}
     differs = f"{where}: teacher normalisation differs from the student's:"
-    for ft_type in sorted({str(getattr(f.type, "name", f.type)) for f in features.values()}):
+    for ft_type in sorted({_type_name(f) for f in features.values()}):
         t, s = _mode(teacher.normalization_mapping, ft_type), _mode(student.normalization_mapping, ft_type)
         if t != s:
             raise ValueError(f"{differs} normalization_mapping[{ft_type!r}] is {t} in the teacher, {s} in the "
@@ -89,7 +94,7 @@ def _check_normalisation(student: CotConfig, teacher: Any, where: str, student_s
                          "student's dataset stats; give a checkpoint written by lerobot-train.")  # fmt: skip
     tol = f"tolerance: relative {STATS_RTOL:g} + absolute {STATS_ATOL:g}"
     for key, ft in features.items():
-        for stat in MODE_STATS.get(_mode(student.normalization_mapping, str(getattr(ft.type, "name", ft.type))), ()):
+        for stat in MODE_STATS.get(_mode(student.normalization_mapping, _type_name(ft)), ()):
             if (student_stats.get(key) or {}).get(stat) is None:
                 continue  # the student's dataset has none either: its own normaliser refuses that, not this check
             s = torch.as_tensor(np.asarray(student_stats[key][stat], dtype=np.float64))
