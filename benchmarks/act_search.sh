@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 work=$1 jobs=$2
 shift 2
 PY=${PYTHON:-python}
-declare -A FLOOR=([1e-4]=1e-6 [3e-4]=3e-6 [1e-3]=1e-5)  # 1% of the peak
+declare -A FLOOR=([1e-4]=1e-6 [3e-4]=3e-6 [1e-3]=1e-5 [3e-3]=3e-5)  # 1% of the peak
 opt() {  # peak lr, KL weight
   local floor=${FLOOR[$1]}
   echo "--use_policy_training_preset=false --optimizer.type=adamw --optimizer.lr=$1 --optimizer.weight_decay=1e-4" \
@@ -20,7 +20,7 @@ opt() {  # peak lr, KL weight
     "--scheduler.num_decay_steps=${DECAY_STEPS:-10000} --scheduler.peak_lr=$1 --scheduler.decay_lr=$floor --policy.kl_weight=$2"
 }
 extras=()
-for lr in 1e-4 3e-4 1e-3; do
+for lr in 1e-4 3e-4 1e-3 3e-3; do
   extras+=(--extra "act:lr$lr=$(opt $lr 10)" --extra "act:lr${lr}kl1=$(opt $lr 1)")
 done
 exec "$PY" benchmarks/pusht_evidence.py --work "$work" --save-freq 2000 --parallel 1 --threads 1 --jobs "$jobs" "${extras[@]}" "$@"

@@ -157,7 +157,8 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         ddpm, ddim = r["median_s"]["diffusion DDPM 100 steps"], r["median_s"]["diffusion DDIM 10 steps"]
         for name, t in r["median_s"].items():
-            own = f", {r['params'][name] / 1e6:.2f}M" if name in r["params"] else ""  # not the U-Net's size
+            sizes = r.get("params", {})  # gpu_check's rows time no ACT or narrower student
+            own = f", {sizes[name] / 1e6:.2f}M" if name in sizes else ""  # not the U-Net's size
             out.append(
                 f"| {r['size']} ({r['params_cot'] / 1e6:.1f}M) | {'image+state' if r['images'] else 'state'} "
                 f"| {r['batch']} | {name} (n={r['n'][name]}{own}) | {t * 1e3:.1f} ms | {ddpm / t:.1f}x | {ddim / t:.1f}x |"
