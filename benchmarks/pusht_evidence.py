@@ -215,6 +215,40 @@ def seed_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def heldout_table(runs: list[dict]) -> str:
+    """Per method, variant and setting, for the runs with a held-out sweep: each seed's coverage on the
+    tables' env seeds (100000...) beside the same checkpoint's on the held-out ones, and the difference;
+    then the means over seeds and the mean paired difference ± s.e. over seeds."""
+    import numpy as np
+
+    groups: dict[tuple[str, str, int], list[dict]] = {}
+    for r in runs:
+        if r.get("heldout_sweep"):
+            groups.setdefault((r["method"], r["variant"], r["steps"]), []).append(r)
+    lines = ["| method | variant | steps | setting | per seed: 100000… → held-out (episodes) | mean 100000… | "
+             "mean held-out | held-out − 100000…, ± s.e. over seeds |",
+             "| --- | --- | ---: | --- | --- | ---: | ---: | ---: |"]  # fmt: skip
+    for (method, variant, steps), rs in sorted(groups.items()):
+        rs = sorted(rs, key=lambda r: r["seed"])
+        for solver, nfe in [(x["solver"], x["nfe_setting"]) for x in rs[0]["heldout_sweep"]["results"]]:
+            a, b, cells = [], [], []
+            for r in rs:
+                x = {(y["solver"], y["nfe_setting"]): y for y in r["sweep"]["results"]}.get((solver, nfe))
+                y = {(z["solver"], z["nfe_setting"]): z for z in r["heldout_sweep"]["results"]}.get((solver, nfe))
+                if x and y:
+                    a.append(x["avg_max_reward"])
+                    b.append(y["avg_max_reward"])
+                    cells.append(f"{r['seed']}: {a[-1]:.3f} ({x['n_episodes']}) → {b[-1]:.3f} ({y['n_episodes']})")
+            if not a:
+                continue
+            d = np.subtract(b, a)
+            err = f" ± {d.std(ddof=1) / np.sqrt(len(d)):.3f}" if len(d) > 1 else ""
+            name = f"{solver} {nfe}" if nfe else solver
+            lines.append(f"| {method} | {variant or '–'} | {steps} | {name} | {'; '.join(cells)} | {np.mean(a):.3f} "
+                         f"| {np.mean(b):.3f} | {d.mean():+.3f}{err} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def _flow_groups(runs: list[dict]) -> dict[tuple[str, str], list[dict]]:
     """The flow runs (not Diffusion Policy, not ACT) by (method, variant)."""
     groups: dict[tuple[str, str], list[dict]] = {}
@@ -524,8 +558,9 @@ def main() -> None:
         (a.out / "converged.md").write_text(seed_table(everything))
         (a.out / "room.md").write_text(room_table(everything))
         (a.out / "verdict.md").write_text(verdict_table(everything))
+        (a.out / "heldout.md").write_text(heldout_table(everything))
         plot_coverage(everything, a.out / "coverage_vs_nfe.png")
-        print(f"wrote {old}, converged.md, room.md, verdict.md and coverage_vs_nfe.png")
+        print(f"wrote {old}, converged.md, room.md, verdict.md, heldout.md and coverage_vs_nfe.png")
 
 
 if __name__ == "__main__":

@@ -188,6 +188,10 @@ def test_pusht_evidence_quick_trains_sweeps_and_skips_finished_work(tmp_path):
     assert act["heldout_sweep"]["start_seed"] == 200000 and act["sweep"]["start_seed"] == 100000
     assert act["heldout_sweep"]["results"][0]["n_episodes"] == 2
     assert act["checkpoint_sweeps"] == {"3": act["sweep"]}
+    # the held-out table: that run's figure on each range and their difference
+    a, b = act["sweep"]["results"][0]["avg_max_reward"], act["heldout_sweep"]["results"][0]["avg_max_reward"]
+    (row,) = (tmp_path / "out" / "heldout.md").read_text().splitlines()[2:]
+    assert row.startswith("| act | – | 3 | act 1 | 1: ") and row.endswith(f"| {a:.3f} | {b:.3f} | {b - a:+.3f} |")
 
 
 def test_rtc_guidance_random_reproduces_the_prefix(tmp_path):

@@ -216,6 +216,9 @@ def test_nfe_sweep_measures_nfe_and_writes_report(cot_run):
     assert rows["euler"]["nfe_per_chunk"] == 1.0 and rows["midpoint"]["nfe_per_chunk"] == 2.0
     assert rows["dopri5"]["nfe_per_chunk"] >= 6  # adaptive: at least one accepted step of 6 stages
     assert rows["euler"]["n_episodes"] == 2 and rows["dopri5"]["n_episodes"] == 1
+    for r in rows.values():  # one figure per episode, for paired comparisons; they average to the row's
+        assert len(r["per_episode_max_reward"]) == r["n_episodes"]
+        assert abs(sum(r["per_episode_max_reward"]) / r["n_episodes"] - r["avg_max_reward"]) < 1e-4
     assert (tmp / "sweep" / "nfe_sweep.png").stat().st_size > 1000
     assert "| cot | cot (cot) | midpoint 2 | 2.0 | 2 |" in (tmp / "sweep" / "nfe_sweep.md").read_text(), out
 

@@ -107,6 +107,9 @@ def sweep_checkpoint(
             "avg_max_reward_sem": sem(max_r),
             "success_rate": float(succ.mean()),
             "success_rate_sem": sem(succ),
+            # per env seed, in seed order (and noise seed after noise seed): a paired comparison of two
+            # checkpoints on the same episodes needs them
+            "per_episode_max_reward": [round(float(x), 4) for x in max_r],
         }
 
     def describe(r: dict) -> str:
