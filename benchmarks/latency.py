@@ -181,8 +181,12 @@ def main() -> None:
     p.add_argument("--dp-repeats", type=int, default=3, help="repeats of the slow DDPM-100 contender")
     p.add_argument("--student-dims", default="",
                    help="U-Net widths of smaller students, timed at euler 1 beside ACT: '32,64,128;16,32,64'")
+    p.add_argument("--cot-settings", default=",".join(f"{s}:{n}" for s, n in COT_SETTINGS),
+                   help="cot's sampler settings (solver:NFE); midpoint:2, the encoder share's reference, is always timed")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
+    settings = [(s, int(n)) for s, n in (x.split(":") for x in a.cot_settings.split(",") if x)]
+    COT_SETTINGS[:] = settings + ([("midpoint", 2)] if ("midpoint", 2) not in settings else [])
     student_dims = tuple(tuple(int(x) for x in d.split(",")) for d in a.student_dims.split(";") if d)
     if a.quick:
         SIZES["small"] = dict(TINY_NET)

@@ -23,10 +23,10 @@ def run(script, *args, timeout=600):
 
 
 def test_latency_quick():
-    rows, out = run("latency.py", "--quick", "--student-dims", "8,16")
+    rows, out = run("latency.py", "--quick", "--student-dims", "8,16", "--cot-settings", "euler:1,euler:4,midpoint:4")
     (row,) = rows
-    med = row["median_s"]
-    assert set(med) == {"cot euler NFE 1", "cot midpoint NFE 2", "cot midpoint NFE 4", "diffusion DDPM 100 steps",
+    med = row["median_s"]  # midpoint 2 joins the asked settings: the encoder share is measured against it
+    assert set(med) == {"cot euler NFE 1", "cot euler NFE 4", "cot midpoint NFE 4", "cot midpoint NFE 2", "diffusion DDPM 100 steps",
                         "diffusion DDIM 10 steps", "act 128/512", "act default 512/3200", "cot euler NFE 1, U-Net (8, 16)"}  # fmt: skip
     assert row["params"]["act default 512/3200"] > row["params"]["act 128/512"] > 0
     assert 0 < row["params"]["cot euler NFE 1, U-Net (8, 16)"] < row["params_cot"]  # the narrower student's own U-Net
