@@ -110,6 +110,18 @@ def optimiser_of(ckpt: Path) -> dict:
     return row
 
 
+def network_of(ckpt: Path) -> dict:
+    """A flow checkpoint's U-Net widths, and for a student whether it started from its teacher's weights."""
+    cfg_path = ckpt / "config.json"
+    if not cfg_path.is_file():
+        return {}
+    cfg = json.loads(cfg_path.read_text())
+    row = {"down_dims": cfg.get("down_dims")}
+    if cfg.get("coupling") == "teacher":
+        row["teacher_init"] = cfg.get("teacher_init")
+    return row
+
+
 def coupling_of(args: list[str]) -> str:
     """The coupling a run's lerobot-train arguments set ('' when none does: the config's)."""
     return _last_arg(args, "coupling", "")
@@ -476,7 +488,7 @@ def main() -> None:
         its held-out sweep and its checkpoints' sweeps."""
         name, method, variant, seed = job
         return {"name": name, "method": method, "variant": variant, "seed": seed, "steps": a.steps,
-                **({"objective": objective_of(extra)} if method not in NOT_FLOWS else optimiser_of(ckpt)), "command": job_command(method, variant, seed, a.steps, variant_args(method, variant), quick),
+                **({"objective": objective_of(extra), **network_of(ckpt)} if method not in NOT_FLOWS else optimiser_of(ckpt)), "command": job_command(method, variant, seed, a.steps, variant_args(method, variant), quick),
                 **teacher_of(extra), "extra": extra, "checkpoint": repo_path(ckpt), "coupling_stats":
                 coupling_stats(a.work / "logs" / f"train_{name}.log"), "sweep": result, **(more or {})}  # fmt: skip
 

@@ -419,3 +419,13 @@ def test_a_students_row_names_its_teacher_run_sampler_and_steps(tmp_path):
     }  # fmt: skip
     assert pusht_evidence.teacher_of(["--seed=1000", "--policy.coupling=cot"]) == {}
     assert pusht_evidence.coupling_of(["--seed=1000"]) == ""
+
+
+def test_a_flow_row_records_its_network_widths_and_a_students_teacher_init(teacher_dir, tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import pusht_evidence
+
+    s = student(teacher_dir, teacher_init=False, down_dims=(16, 32))
+    s.save_pretrained(tmp_path / "small")
+    assert pusht_evidence.network_of(tmp_path / "small") == {"down_dims": [16, 32], "teacher_init": False}
+    assert pusht_evidence.network_of(teacher_dir) == {"down_dims": list(state_config().down_dims)}
