@@ -29,7 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import hide_work  # noqa: E402
+from common import hide_work, write_json  # noqa: E402
 
 DEFAULT_ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 LOSS_MARGIN = 0.1  # an episode "lost" by one side: at least this much less max coverage than the other
@@ -111,9 +111,12 @@ def demo_observations(
     return obs, frames
 
 
-def regression_errors(student_path: Path, teacher_path: Path, raw: dict, noises: int, seed: int) -> np.ndarray:
+def regression_errors(
+    student_path: Path, teacher_path: Path, raw: dict, noises: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Per frame: the mean over ``noises`` noise draws of the student's euler-1 endpoint's squared error
-    against the teacher's euler-4 endpoint, per action element, in the student's normalised units."""
+    against the teacher's euler-4 endpoint, per action element, in the student's normalised units; over the
+    whole chunk, and over the actions a rollout executes (``n_action_steps`` from the current step)."""
     import torch
     from lerobot.policies.factory import make_pre_post_processors
 
@@ -129,6 +132,9 @@ def regression_errors(student_path: Path, teacher_path: Path, raw: dict, noises:
     g = torch.Generator().manual_seed(seed)
     shape = (len(raw["observation.state"]), student.config.horizon, student.config.action_feature.shape[0])
     err = torch.zeros(shape[0], dtype=torch.float64)
+    run = torch.zeros(shape[0], dtype=torch.float64)
+    first = student.config.n_obs_steps - 1  # the chunk starts at the oldest observation
+    executed = slice(first, first + student.config.n_action_steps)
     with torch.no_grad():
         s_cond, t_vel = sm.encode(batch), tm.sampling_velocity(tm.encode(batch))
         for _ in range(noises):
@@ -137,8 +143,10 @@ def regression_errors(student_path: Path, teacher_path: Path, raw: dict, noises:
                                           clip=tcfg.clip_actions)  # fmt: skip
             student.config.solver, student.config.num_inference_steps = "euler", 1
             pred, _ = sm.sample(s_cond, noise=x0)
-            err += (pred.double() - target.double()).pow(2).flatten(1).mean(1)
-    return (err / noises).numpy()
+            sq = (pred.double() - target.double()).pow(2)
+            err += sq.flatten(1).mean(1)
+            run += sq[:, executed].flatten(1).mean(1)
+    return (err / noises).numpy(), (run / noises).numpy()
 
 
 def markdown(r: dict) -> str:
@@ -154,12 +162,15 @@ def markdown(r: dict) -> str:
         f"{p['teacher_on_lost']:.2f} / {p['student_on_lost']:.2f} | {p['both_below_0.5']} |", "",
         f"Regression error (student euler 1 against teacher euler 4, same noise; {e['noises']} noises per frame; "
         "mean squared error per normalised action element):", "",
-        "| frames | n | error | ± s.e. |", "| --- | ---: | ---: | ---: |",
+        "| frames | n | whole chunk | ± s.e. | executed actions | ± s.e. | the teacher's own euler 1: chunk / executed |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
     ]  # fmt: skip
     for name in ("train", "held_out"):
         x = e[name]
-        out.append(f"| {x['label']} | {x['n']} | {x['mean']:.4f} | {x['sem']:.4f} |")
-    out += ["", f"Held-out / train error: {e['held_out']['mean'] / e['train']['mean']:.2f}."]
+        out.append(f"| {x['label']} | {x['n']} | {x['mean']:.4f} | {x['sem']:.4f} | {x['executed_mean']:.4f} "
+                   f"| {x['executed_sem']:.4f} | {x['teacher_euler1_mean']:.4f} / {x['teacher_euler1_executed_mean']:.4f} |")  # fmt: skip
+    out += ["", f"Unseen / training demonstrations: {e['held_out']['mean'] / e['train']['mean']:.2f} (whole chunk), "
+            f"{e['held_out']['executed_mean'] / e['train']['executed_mean']:.2f} (executed actions)."]  # fmt: skip
     return "\n".join(out) + "\n"
 
 
@@ -192,14 +203,18 @@ def main(argv: list[str] | None = None) -> int:
     for name, eps, label in (("train", range(a.train_episodes), f"training demonstrations (first {a.train_episodes})"),
                              ("held_out", range(a.train_episodes, n_demos), "unseen demonstrations (the rest)")):  # fmt: skip
         raw, _ = demo_observations(a.zarr, eps, a.frames, n_obs, a.seed)
-        err = regression_errors(a.student, a.teacher, raw, a.noises, a.seed)
-        reg[name] = {"label": label, "n": len(err), "mean": float(err.mean()), "sem": sem(err)}
-        print(f"{label}: error {err.mean():.4f} ± {sem(err):.4f} ({len(err)} frames)", flush=True)
+        err, run = regression_errors(a.student, a.teacher, raw, a.noises, a.seed)
+        ref, ref_run = regression_errors(a.teacher, a.teacher, raw, a.noises, a.seed)  # the scale: its own one step
+        reg[name] = {"label": label, "n": len(err), "mean": float(err.mean()), "sem": sem(err),
+                     "executed_mean": float(run.mean()), "executed_sem": sem(run),
+                     "teacher_euler1_mean": float(ref.mean()), "teacher_euler1_executed_mean": float(ref_run.mean())}  # fmt: skip
+        print(f"{label}: error {err.mean():.4f} ± {sem(err):.4f}, executed {run.mean():.4f} ({len(err)} frames)", flush=True)
     report = {"student": str(a.student), "teacher": str(a.teacher),
               "rollouts": paired_rollouts(s_row, t_row, start), "regression": reg}  # fmt: skip
     a.out.mkdir(parents=True, exist_ok=True)
     work = a.work or a.student.resolve().parents[4]  # <work>/train/<run>/checkpoints/last/pretrained_model
-    (a.out / "student_gap.json").write_text(hide_work(json.dumps(report, indent=1), work) + "\n")
+    write_json(a.out / "student_gap.json", report)  # strict JSON (a NaN is written as null)
+    (a.out / "student_gap.json").write_text(hide_work((a.out / "student_gap.json").read_text(), work))
     (a.out / "student_gap.md").write_text(hide_work(markdown(report), work))
     print(markdown(report))
     return 0

@@ -81,7 +81,7 @@ def test_regression_error_compares_the_students_one_step_with_the_teachers_four_
     g = torch.Generator().manual_seed(0)
     raw = {"observation.state": torch.rand(5, 2, 2, generator=g),
            "observation.environment_state": torch.rand(5, 2, 4, generator=g)}  # fmt: skip
-    same = student_gap.regression_errors(teacher, teacher, raw, noises=3, seed=0)
-    assert np.allclose(same, 0.0, atol=1e-10)  # a straight field: one step is four steps, noise by noise
-    off = student_gap.regression_errors(_constant_field(tiny_state_ds, tmp_path / "s", 0.5), teacher, raw, 3, 0)
-    assert np.allclose(off, 0.2**2, rtol=1e-5)
+    same, same_run = student_gap.regression_errors(teacher, teacher, raw, noises=3, seed=0)
+    assert np.allclose(same, 0.0, atol=1e-10) and np.allclose(same_run, 0.0, atol=1e-10)  # one step is four here
+    off, off_run = student_gap.regression_errors(_constant_field(tiny_state_ds, tmp_path / "s", 0.5), teacher, raw, 3, 0)
+    assert np.allclose(off, 0.2**2, rtol=1e-5) and np.allclose(off_run, 0.2**2, rtol=1e-5)
