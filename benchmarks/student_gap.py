@@ -119,6 +119,7 @@ def regression_errors(
     whole chunk, and over the actions a rollout executes (``n_action_steps`` from the current step)."""
     import torch
     from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.processor.converters import batch_to_transition, transition_to_batch
 
     from lerobot_cot.core.teacher import teacher_endpoints
     from lerobot_cot.policy.modeling_cot import CotPolicy
@@ -127,7 +128,10 @@ def regression_errors(
     teacher = CotPolicy.from_pretrained(teacher_path).eval()
     pre, _ = make_pre_post_processors(policy_cfg=student.config, pretrained_path=str(student_path))
     normalizer = next(s for s in pre.steps if type(s).__name__ == "NormalizerProcessorStep")
-    batch = normalizer(dict(raw))  # the student's normalised observations, which the teacher also sees in training
+    # the student's normalised observations, which the teacher also sees in training (a step reads a transition)
+    batch = transition_to_batch(normalizer(batch_to_transition(dict(raw))))
+    if torch.equal(batch["observation.state"], raw["observation.state"]):
+        raise RuntimeError("the normaliser left the observations as they were; the comparison would be meaningless")
     sm, tm, tcfg = student.inference_model, teacher.inference_model, teacher.config
     g = torch.Generator().manual_seed(seed)
     shape = (len(raw["observation.state"]), student.config.horizon, student.config.action_feature.shape[0])
