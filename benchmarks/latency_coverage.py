@@ -31,8 +31,10 @@ ROWS = [
     ("MeanFlow", ("independent", "meanflow", 6000), ("euler", 2), "cot euler NFE 2"),
     ("MeanFlow", ("independent", "meanflow", 6000), ("euler", 4), "cot euler NFE 4"),
     ("student of MeanFlow, 1,000 steps", ("independent", "mfteacherzero1k", 1000), ("euler", 1), "cot euler NFE 1"),
-    ("small student of MeanFlow, U-Net (16, 32, 64)", ("independent", "mfsmall16", 3000), ("euler", 1),
+    ("small student of MeanFlow, U-Net (16, 32, 64), lr 1e-4", ("independent", "mfsmall16", 3000), ("euler", 1),
      "cot euler NFE 1, U-Net (16, 32, 64)"),
+    ("small student of MeanFlow, U-Net (16, 32, 64), lr 1e-3", ("independent", "mfsmall16lr1e-3", 3000),
+     ("euler", 1), "cot euler NFE 1, U-Net (16, 32, 64)"),
     ("Diffusion Policy", ("diffusion", "envnorm", 6000), ("ddim", 10), "diffusion DDIM 10 steps"),
     ("Diffusion Policy", ("diffusion", "envnorm", 6000), ("ddpm", 100), "diffusion DDPM 100 steps"),
 ]  # fmt: skip
