@@ -372,7 +372,8 @@ def test_act_search_gives_each_job_its_learning_rate_schedule_and_kl_weight(tmp_
     args = json.loads(proc.stdout)
     assert args[:2] == ["benchmarks/pusht_evidence.py", "--work"] and args[args.index("--jobs") + 1] == "act:lr1e-3kl1:s2000"
     extras = dict(args[i + 1].split("=", 1) for i, a in enumerate(args) if a == "--extra")
-    assert set(extras) == {f"act:lr{lr}{kl}" for lr in ("1e-4", "3e-4", "1e-3") for kl in ("", "kl1")}
+    assert set(extras) == {f"act:lr{lr}{kl}" for lr in ("1e-4", "3e-4", "1e-3", "3e-3") for kl in ("", "kl1")}
+    assert "--scheduler.decay_lr=3e-5" in extras["act:lr3e-3"]  # 1% of its peak too
     flags = dict(f.removeprefix("--").split("=", 1) for f in extras["act:lr1e-3kl1"].split())
     assert flags["use_policy_training_preset"] == "false" and flags["optimizer.type"] == "adamw"
     assert (flags["optimizer.lr"], flags["scheduler.peak_lr"], flags["scheduler.decay_lr"]) == ("1e-3", "1e-3", "1e-5")
