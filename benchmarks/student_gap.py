@@ -21,22 +21,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import ZARR as DEFAULT_ZARR  # noqa: E402
 from common import hide_work, write_json  # noqa: E402
 
-DEFAULT_ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+from lerobot_cot.eval.settings import sem  # noqa: E402
+
 LOSS_MARGIN = 0.1  # an episode "lost" by one side: at least this much less max coverage than the other
-
-
-def sem(x: np.ndarray) -> float:
-    return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
 
 
 def sweep_row(path: Path, solver: str, nfe: int) -> dict:
@@ -141,11 +137,11 @@ def regression_errors(
     executed = slice(first, first + student.config.n_action_steps)
     with torch.no_grad():
         s_cond, t_vel = sm.encode(batch), tm.sampling_velocity(tm.encode(batch))
+        student.config.solver, student.config.num_inference_steps = "euler", 1
         for _ in range(noises):
             x0 = torch.randn(shape, generator=g)
             target, _ = teacher_endpoints(t_vel, x0, "euler", 4, tcfg.ode_atol, tcfg.ode_rtol, tcfg.ode_max_nfe,
                                           clip=tcfg.clip_actions)  # fmt: skip
-            student.config.solver, student.config.num_inference_steps = "euler", 1
             pred, _ = sm.sample(s_cond, noise=x0)
             sq = (pred.double() - target.double()).pow(2)
             err += sq.flatten(1).mean(1)
