@@ -143,6 +143,39 @@ def test_the_loss_is_on_the_teachers_pairs_and_zero_time_regresses_onto_the_endp
     assert not torch.allclose(losses, on_data)
 
 
+def test_state_noise_perturbs_the_states_both_networks_see_in_training_only(teacher_dir):
+    """teacher_state_noise: the teacher labels the perturbed states and the student learns on the same
+    ones (exact pairs off the demonstrations' states); evaluation batches are never perturbed."""
+    s = student(teacher_dir, time_sampling="zero", teacher_init=False, solver="euler", num_inference_steps=1,
+                teacher_state_noise=0.1)  # fmt: skip
+    batch = random_batch(s.config, batch_size=4, seed=4)
+    tm = s.teacher().inference_model
+
+    def regression(b, x0):
+        x1 = teacher_endpoints(tm.sampling_velocity(tm.encode(b)), x0, "midpoint", 4)[0]
+        v = s.model.velocity(torch.zeros(4), x0, s.model.encode(b))
+        return ((v - (x1 - x0)) ** 2).flatten(1).mean(1)
+
+    torch.manual_seed(7)
+    losses, _ = s(batch, reduction="none")
+    torch.manual_seed(7)  # the state noise is drawn first, then the pairs' noise
+    noisy = dict(batch)
+    for key in ("observation.state", "observation.environment_state"):
+        noisy[key] = batch[key] + 0.1 * torch.randn_like(batch[key])
+    x0 = torch.randn_like(batch["action"])
+    with torch.no_grad():
+        torch.testing.assert_close(losses, regression(noisy, x0))
+        assert not torch.allclose(losses, regression(batch, x0))  # the noise reaches both networks
+    s.eval()
+    torch.manual_seed(7)
+    clean, _ = s(batch, reduction="none")
+    torch.manual_seed(7)
+    with torch.no_grad():
+        torch.testing.assert_close(clean, regression(batch, torch.randn_like(batch["action"])))
+    refused("teacher_state_noise", lambda: state_config(coupling="independent", teacher_state_noise=0.1))
+    refused("teacher_state_noise", lambda: student(teacher_dir, teacher_state_noise=-0.1))
+
+
 def test_a_meanflow_student_regresses_its_one_step_onto_its_meanflow_teachers_endpoint(tmp_path):
     """A MeanFlow teacher teaches a MeanFlow student from its weights; with time_sampling="zero" the loss is
     ||u(x0, 0, 1) - (T(x0) - x0)||^2, T the teacher's own euler-N rule (steps of 1/N)."""

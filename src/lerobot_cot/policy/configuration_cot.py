@@ -53,6 +53,7 @@ FIELD_RANGES: dict[str, str] = {
     "teacher_path": "a checkpoint (local folder or Hub id) when coupling='teacher', else None",
     "teacher_solver": f"None (the teacher's own) or one of {[s for s in SOLVERS if s != 'adaflow']}",
     "teacher_num_inference_steps": "None (the teacher's own) or an integer >= 1",
+    "teacher_state_noise": "a float >= 0; > 0 only with coupling='teacher'",
     "solver": f"one of {list(SOLVERS)}, or None (euler for time_sampling='zero', else midpoint)",
     "num_inference_steps": "an integer >= 1, a multiple of 2 for midpoint and of 4 for rk4, or None (1 for "
     "time_sampling='zero' at euler, else 2)",
@@ -162,6 +163,11 @@ class CotConfig(PreTrainedConfig):
         teacher_solver, teacher_num_inference_steps: The teacher's sampler for the pairs (None: the
             teacher config's own ``solver`` / ``num_inference_steps``).
         teacher_init: Start the student from the teacher's (EMA) weights; False starts it fresh.
+        teacher_state_noise: Standard deviation of Gaussian noise added to the normalised state
+            observations (``observation.state``, ``observation.environment_state``; not images) of each
+            training batch of ``coupling="teacher"``, before the teacher labels it. The teacher's endpoint
+            is its answer for the perturbed state, so the pairs stay exact; the student sees states
+            beyond the demonstrations'. 0 (default) adds none.
         gamma: Weight of the condition term, ``"auto"`` or a float >= 0. The cost is
             ``||x0 - x1||^2 + gamma^2 ||c0 - c1||^2`` over flattened normalised chunks.
         gamma_ratio: With ``gamma="auto"``, gamma is set per batch so that
@@ -325,6 +331,7 @@ class CotConfig(PreTrainedConfig):
     teacher_solver: str | None = None
     teacher_num_inference_steps: int | None = None
     teacher_init: bool = True
+    teacher_state_noise: float = 0.0
 
     # Inference (None: the default of the training, see default_sampler)
     solver: str | None = None
@@ -443,6 +450,10 @@ class CotConfig(PreTrainedConfig):
                 or (self.teacher_solver in SOLVERS and self.teacher_solver != "adaflow"),
                 "teacher_num_inference_steps": self.teacher_num_inference_steps is None
                 or pos_int(self.teacher_num_inference_steps),
+                "teacher_state_noise": isinstance(self.teacher_state_noise, int | float)
+                and math.isfinite(self.teacher_state_noise)
+                and self.teacher_state_noise >= 0
+                and (self.teacher_state_noise == 0 or self.coupling == "teacher"),
                 "solver": self.solver in SOLVERS,
                 "num_inference_steps": pos_int(self.num_inference_steps),
                 "gamma": self.gamma == "auto" or (math.isfinite(g) and g >= 0),

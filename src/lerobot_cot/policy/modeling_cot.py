@@ -624,8 +624,9 @@ class CotPolicy(PreTrainedPolicy):
     def _teacher_pair(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Tensor, Tensor, dict[str, float]]:
         """(the batch as the student sees it, noise, the teacher's endpoints from that noise, statistics).
 
-        Images get one random crop for both networks (see ``same_random_crop``); the pairs are computed
-        without gradient on the student's normalised observations, by the teacher's sampler.
+        Images get one random crop for both networks (see ``same_random_crop``) and states the noise of
+        ``teacher_state_noise``; the pairs are computed without gradient on the student's normalised
+        observations, by the teacher's sampler.
         """
         teacher = self.teacher()
         data = batch[ACTION]
@@ -633,6 +634,11 @@ class CotPolicy(PreTrainedPolicy):
             teacher.to(data.device)
         if self.training:
             batch = same_random_crop(batch, list(self.config.image_features), self.config.crop_shape)
+            if self.config.teacher_state_noise > 0:  # both networks see the same perturbed states
+                batch = dict(batch)
+                for key in (OBS_STATE, OBS_ENV_STATE):
+                    if key in batch:
+                        batch[key] = batch[key] + self.config.teacher_state_noise * torch.randn_like(batch[key])
         x0 = torch.randn_like(data)
         tm, tcfg = teacher.inference_model, teacher.config
         with torch.no_grad():
