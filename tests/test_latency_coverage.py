@@ -13,7 +13,8 @@ import latency_coverage as lc  # noqa: E402
 
 
 def _run(name, method, variant, steps, seed, setting, a, b=None):
-    res = lambda v: {"results": [{"solver": setting[0], "nfe_setting": setting[1], "avg_max_reward": v}]}  # noqa: E731
+    res = lambda v: {"results": [{"solver": setting[0], "nfe_setting": setting[1], "avg_max_reward": v,  # noqa: E731
+                                  "n_episodes": 100}]}
     return {"name": name, "method": method, "variant": variant, "steps": steps, "seed": seed, "sweep": res(a),
             **({"heldout_sweep": res(b)} if b is not None else {})}  # fmt: skip
 
@@ -35,3 +36,23 @@ def test_rows_pair_one_latency_run_with_coverage_over_seeds_on_each_range(tmp_pa
     assert "| CFM | euler 1 | 1 | 5.0 ms | 2.50 | 0.800 ± 0.100 (2) | 0.500 (1) |" in text
     lc.plot(list(rows.values()), tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_heldout_table_joins_runs_files_and_pairs_each_checkpoint_across_ranges(tmp_path):
+    import json
+
+    import heldout_table
+
+    a = [_run("act_lr1e-3_s1000", "act", "lr1e-3", 10000, 1000, ("act", 1), 0.70, 0.75),
+         _run("independent_s1000", "independent", "", 6000, 1000, ("euler", 1), 0.80, 0.60)]  # fmt: skip
+    b = [_run("independent_s1000", "independent", "", 6000, 1000, ("euler", 1), 0.90, 0.70),  # replaces a's
+         _run("independent_s2000", "independent", "", 6000, 2000, ("euler", 1), 0.80, 0.80),
+         _run("independent_s3000", "independent", "", 6000, 3000, ("euler", 1), 0.50)]  # no held-out sweep
+    for name, runs in (("a.json", a), ("b.json", b)):
+        (tmp_path / name).write_text(json.dumps({"runs": runs}))
+    out = tmp_path / "t" / "heldout.md"
+    assert heldout_table.main(["--runs", str(tmp_path / "a.json"), "--runs", str(tmp_path / "b.json"), "--out", str(out)]) == 0
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| act") or line.startswith("| independent")]
+    assert rows[0].startswith("| act | lr1e-3 | 10000 | act 1 | 1000: 0.700 (100) → 0.750 (100) |")
+    assert rows[1].startswith("| independent | – | 6000 | euler 1 | 1000: 0.900 (100) → 0.700 (100); 2000: 0.800")
+    assert rows[1].endswith("| 0.850 | 0.750 | -0.100 ± 0.100 |") and len(rows) == 2
