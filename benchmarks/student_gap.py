@@ -69,6 +69,16 @@ def paired_rollouts(student: dict, teacher: dict, start_seed: int) -> dict:
     }  # fmt: skip
 
 
+def against_rollouts(student: dict, sweep: Path, setting: str, start_seed: int) -> dict:
+    """The student's euler-1 row paired with another policy's ``setting`` (``solver:NFE``, e.g. Diffusion
+    Policy's ``ddpm:100``) in its sweep on the same env seeds."""
+    solver, nfe = setting.split(":")
+    if json.loads(Path(sweep).read_text())["checkpoints"][0]["start_seed"] != start_seed:
+        raise ValueError(f"{sweep} starts from other env seeds than the student's sweep; a paired comparison needs the same")
+    return {**paired_rollouts(student, sweep_row(sweep, solver, int(nfe)), start_seed), "setting": setting,
+            "sweep": str(sweep)}  # fmt: skip
+
+
 def demo_observations(
     zarr_path: Path, episodes: range, n_frames: int, n_obs_steps: int, seed: int
 ) -> tuple[dict, np.ndarray]:
@@ -165,6 +175,13 @@ def markdown(r: dict) -> str:
         "| frames | n | whole chunk | ± s.e. | executed actions | ± s.e. | the teacher's own euler 1: chunk / executed |",
         "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
     ]  # fmt: skip
+    if "against" in r:
+        q = r["against"]
+        out[8:8] = [f"Against `{q['sweep']}` at {q['setting'].replace(':', ' ')}, the same episodes:", "",
+                    "| student | other | student − other (paired) | episodes the student loses by > 0.1 | ... wins by > 0.1 |",
+                    "| ---: | ---: | ---: | ---: | ---: |",
+                    f"| {q['student_mean']:.3f} | {q['teacher_mean']:.3f} | {q['mean_difference']:+.3f} ± "
+                    f"{q['mean_difference_sem']:.3f} | {q['student_loses']} | {q['student_wins']} |", ""]  # fmt: skip
     for name in ("train", "held_out"):
         x = e[name]
         out.append(f"| {x['label']} | {x['n']} | {x['mean']:.4f} | {x['sem']:.4f} | {x['executed_mean']:.4f} "
@@ -187,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--work", type=Path, default=None, help="named <work> in the report (default: the runs' folder)")
+    p.add_argument("--against", type=Path, default=None,
+                   help="another policy's nfe_sweep.json on the same env seeds (e.g. Diffusion Policy's)")
+    p.add_argument("--against-setting", default="ddpm:100", help="its row to pair with, solver:NFE")
     a = p.parse_args(argv)
     import torch
 
@@ -211,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{label}: error {err.mean():.4f} ± {sem(err):.4f}, executed {run.mean():.4f} ({len(err)} frames)", flush=True)
     report = {"student": str(a.student), "teacher": str(a.teacher),
               "rollouts": paired_rollouts(s_row, t_row, start), "regression": reg}  # fmt: skip
+    if a.against is not None:
+        report["against"] = against_rollouts(s_row, a.against, a.against_setting, start)
     a.out.mkdir(parents=True, exist_ok=True)
     work = a.work or a.student.resolve().parents[4]  # <work>/train/<run>/checkpoints/last/pretrained_model
     write_json(a.out / "student_gap.json", report)  # strict JSON (a NaN is written as null)

@@ -30,6 +30,22 @@ def test_rollouts_are_compared_episode_by_episode():
     assert r["worst"][0] == {"seed": 200001, "student": 0.2, "teacher": 0.8}
 
 
+def test_the_student_is_paired_with_another_policys_setting_on_the_same_episodes(tmp_path):
+    import json
+
+    row = lambda solver, nfe, v: {"solver": solver, "nfe_setting": nfe, "per_episode_max_reward": v}  # noqa: E731
+    dp = {"checkpoints": [{"start_seed": 200000, "results": [row("ddim", 10, [0.1, 0.1]), row("ddpm", 100, [0.5, 1.0])]}]}
+    (tmp_path / "dp.json").write_text(json.dumps(dp))
+    s = {"per_episode_max_reward": [0.9, 0.7]}
+    r = student_gap.against_rollouts(s, tmp_path / "dp.json", "ddpm:100", 200000)
+    assert r["teacher_mean"] == pytest.approx(0.75) and r["mean_difference"] == pytest.approx(0.05)
+    assert (r["student_loses"], r["student_wins"], r["setting"]) == (1, 1, "ddpm:100")
+    with pytest.raises(ValueError, match="other env seeds"):
+        student_gap.against_rollouts(s, tmp_path / "dp.json", "ddpm:100", 100000)
+    with pytest.raises(ValueError, match="no ddpm 10 row"):
+        student_gap.against_rollouts(s, tmp_path / "dp.json", "ddpm:10", 200000)
+
+
 def test_a_sweep_without_per_episode_figures_is_refused(tmp_path):
     import json
 
