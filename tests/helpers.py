@@ -288,6 +288,9 @@ BAD_VALUES = [
     ("teacher_path", "some/teacher"),  # only with coupling="teacher"
     ("teacher_solver", "adaflow"),
     ("teacher_num_inference_steps", 0),
+    ("teacher_state_noise", -0.1),
+    ("teacher_state_noise", float("nan")),
+    ("teacher_state_noise", 0.1),  # > 0 without coupling="teacher"
     ("meanflow_time_draw", "logit"),
     ("meanflow_end_mean", float("nan")),
     ("meanflow_end_std", 0.0),
