@@ -75,7 +75,11 @@ def against_rollouts(student: dict, sweep: Path, setting: str, start_seed: int) 
     solver, nfe = setting.split(":")
     if json.loads(Path(sweep).read_text())["checkpoints"][0]["start_seed"] != start_seed:
         raise ValueError(f"{sweep} starts from other env seeds than the student's sweep; a paired comparison needs the same")
-    return {**paired_rollouts(student, sweep_row(sweep, solver, int(nfe)), start_seed), "setting": setting,
+    other = sweep_row(sweep, solver, int(nfe))
+    if len(other["per_episode_max_reward"]) != len(student["per_episode_max_reward"]):
+        raise ValueError(f"{sweep}'s {setting} row has {len(other['per_episode_max_reward'])} episodes, the student's "
+                         f"{len(student['per_episode_max_reward'])}; a paired comparison needs the same episodes")  # fmt: skip
+    return {**paired_rollouts(student, other, start_seed), "setting": setting,
             "sweep": str(sweep)}  # fmt: skip
 
 

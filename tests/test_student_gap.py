@@ -44,6 +44,8 @@ def test_the_student_is_paired_with_another_policys_setting_on_the_same_episodes
         student_gap.against_rollouts(s, tmp_path / "dp.json", "ddpm:100", 100000)
     with pytest.raises(ValueError, match="no ddpm 10 row"):
         student_gap.against_rollouts(s, tmp_path / "dp.json", "ddpm:10", 200000)
+    with pytest.raises(ValueError, match="the same episodes"):
+        student_gap.against_rollouts({"per_episode_max_reward": [0.9]}, tmp_path / "dp.json", "ddpm:100", 200000)
 
 
 def test_a_sweep_without_per_episode_figures_is_refused(tmp_path):

@@ -174,6 +174,10 @@ def test_state_noise_perturbs_the_states_both_networks_see_in_training_only(teac
         torch.testing.assert_close(clean, regression(batch, torch.randn_like(batch["action"])))
     refused("teacher_state_noise", lambda: state_config(coupling="independent", teacher_state_noise=0.1))
     refused("teacher_state_noise", lambda: student(teacher_dir, teacher_state_noise=-0.1))
+    images_only = tiny_config(coupling="teacher", teacher_path=str(teacher_dir), teacher_state_noise=0.1)
+    del images_only.input_features["observation.state"]
+    assert images_only.robot_state_feature is None and images_only.env_state_feature is None
+    refused("has none", lambda: CotPolicy(images_only))
 
 
 def test_a_meanflow_student_regresses_its_one_step_onto_its_meanflow_teachers_endpoint(tmp_path):

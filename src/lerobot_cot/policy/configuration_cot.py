@@ -167,7 +167,8 @@ class CotConfig(PreTrainedConfig):
             observations (``observation.state``, ``observation.environment_state``; not images) of each
             training batch of ``coupling="teacher"``, before the teacher labels it. The teacher's endpoint
             is its answer for the perturbed state, so the pairs stay exact; the student sees states
-            beyond the demonstrations'. 0 (default) adds none.
+            beyond the demonstrations'. Each frame of the observation history gets its own draw. Refused
+            for a policy without state inputs. 0 (default) adds none.
         gamma: Weight of the condition term, ``"auto"`` or a float >= 0. The cost is
             ``||x0 - x1||^2 + gamma^2 ||c0 - c1||^2`` over flattened normalised chunks.
         gamma_ratio: With ``gamma="auto"``, gamma is set per batch so that

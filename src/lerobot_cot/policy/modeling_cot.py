@@ -296,6 +296,9 @@ class CotPolicy(PreTrainedPolicy):
         # A fresh training run loads it here (so a bad teacher fails before training) and by default starts
         # from its weights; a resumed run loads it at its first training batch; evaluation never does.
         self.__dict__["_teacher"] = None
+        if config.teacher_state_noise > 0 and config.robot_state_feature is None and config.env_state_feature is None:
+            raise ValueError("`teacher_state_noise` perturbs state observations, and this policy has none "
+                             "(observation.state or observation.environment_state); set it to 0.")  # fmt: skip
         stats = kwargs.get("dataset_stats")
         self.__dict__["_dataset_stats"] = stats if stats is not None else getattr(dataset_meta, "stats", None)
         if config.coupling == "teacher" and dataset_meta is not None and not loading:
