@@ -46,6 +46,11 @@ def sweep_row(path: Path, solver: str, nfe: int) -> dict:
     raise ValueError(f"{path}: no {solver} {nfe} row (it has {[(r['solver'], r['nfe_setting']) for r in rows]})")
 
 
+def start_seed_of(path: Path) -> int:
+    """The first env seed of a sweep file's (first checkpoint's) rollouts."""
+    return json.loads(Path(path).read_text())["checkpoints"][0]["start_seed"]
+
+
 def paired_rollouts(student: dict, teacher: dict, start_seed: int) -> dict:
     """Paired per-episode comparison of two sweep rows over the same env seeds."""
     s = np.asarray(student["per_episode_max_reward"], dtype=np.float64)
@@ -73,7 +78,7 @@ def against_rollouts(student: dict, sweep: Path, setting: str, start_seed: int) 
     """The student's euler-1 row paired with another policy's ``setting`` (``solver:NFE``, e.g. Diffusion
     Policy's ``ddpm:100``) in its sweep on the same env seeds."""
     solver, nfe = setting.split(":")
-    if json.loads(Path(sweep).read_text())["checkpoints"][0]["start_seed"] != start_seed:
+    if start_seed_of(sweep) != start_seed:
         raise ValueError(f"{sweep} starts from other env seeds than the student's sweep; a paired comparison needs the same")
     other = sweep_row(sweep, solver, int(nfe))
     if len(other["per_episode_max_reward"]) != len(student["per_episode_max_reward"]):
@@ -216,8 +221,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     s_row, t_row = sweep_row(a.student_sweep, "euler", 1), sweep_row(a.teacher_sweep, "euler", 4)
-    start = json.loads(a.student_sweep.read_text())["checkpoints"][0]["start_seed"]
-    if json.loads(a.teacher_sweep.read_text())["checkpoints"][0]["start_seed"] != start:
+    start = start_seed_of(a.student_sweep)
+    if start_seed_of(a.teacher_sweep) != start:
         raise ValueError("the two sweeps start from different env seeds; a paired comparison needs the same")
     n_obs = json.loads((a.student / "config.json").read_text())["n_obs_steps"]
     from lerobot_cot.data.pusht_convert import read_zarr
