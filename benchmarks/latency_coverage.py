@@ -24,12 +24,14 @@ ACT = "act 128/512"
 # (row label, (method, variant, steps) of the runs, their sweep setting, the latency.py contender timed for it)
 ROWS = [
     ("ACT 128/512, AdamW lr 1e-3, cosine", ("act", "lr1e-3", 10000), ("act", 1), ACT),
+    ("ACT 128/512, AdamW lr 1e-3, cosine over 24,000 steps", ("act", "lr1e-3d24000", 24000), ("act", 1), ACT),
     ("CFM", ("independent", "", 6000), ("euler", 1), "cot euler NFE 1"),
     ("CFM", ("independent", "", 6000), ("midpoint", 2), "cot midpoint NFE 2"),
     ("CFM", ("independent", "", 6000), ("euler", 4), "cot euler NFE 4"),
     ("MeanFlow", ("independent", "meanflow", 6000), ("euler", 1), "cot euler NFE 1"),
     ("MeanFlow", ("independent", "meanflow", 6000), ("euler", 2), "cot euler NFE 2"),
     ("MeanFlow", ("independent", "meanflow", 6000), ("euler", 4), "cot euler NFE 4"),
+    ("student of CFM, 1,000 steps", ("independent", "teacherzero1k", 1000), ("euler", 1), "cot euler NFE 1"),
     ("student of MeanFlow, 1,000 steps", ("independent", "mfteacherzero1k", 1000), ("euler", 1), "cot euler NFE 1"),
     ("student of MeanFlow, its euler-8 pairs, 1,000 steps", ("independent", "mfteacherzero1ke8", 1000), ("euler", 1),
      "cot euler NFE 1"),
