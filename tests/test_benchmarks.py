@@ -362,7 +362,8 @@ def test_act_size_quick_counts_flops_side_by_side():
 
 def test_act_search_gives_each_job_its_learning_rate_schedule_and_kl_weight(tmp_path):
     """act_search.sh's arguments to pusht_evidence.py (its Python replaced by one that prints them): every
-    variant's AdamW lr, the cosine schedule from that peak down to 1% of it, and the KL weight."""
+    variant's AdamW lr, the cosine schedule from that peak down to 1% of it, the KL weight, and the stage-B
+    variants' schedule length."""
     printer = tmp_path / "print_args"
     printer.write_text("#!/usr/bin/env python3\nimport json, sys\nprint(json.dumps(sys.argv[1:]))\n")
     printer.chmod(0o755)
@@ -372,10 +373,16 @@ def test_act_search_gives_each_job_its_learning_rate_schedule_and_kl_weight(tmp_
     args = json.loads(proc.stdout)
     assert args[:2] == ["benchmarks/pusht_evidence.py", "--work"] and args[args.index("--jobs") + 1] == "act:lr1e-3kl1:s2000"
     extras = dict(args[i + 1].split("=", 1) for i, a in enumerate(args) if a == "--extra")
-    assert set(extras) == {f"act:lr{lr}{kl}" for lr in ("1e-4", "3e-4", "1e-3", "3e-3") for kl in ("", "kl1")}
+    lrs = ("1e-4", "3e-4", "1e-3", "3e-3")
+    budgets = (16000, 20000, 24000, 30000, 40000)
+    assert set(extras) == ({f"act:lr{lr}{kl}" for lr in lrs for kl in ("", "kl1")}
+                           | {f"act:lr{lr}d{n}" for lr in lrs for n in budgets})  # fmt: skip
+    long = dict(f.removeprefix("--").split("=", 1) for f in extras["act:lr1e-3d24000"].split())
+    assert (long["scheduler.num_decay_steps"], long["optimizer.lr"], long["policy.kl_weight"]) == ("24000", "1e-3", "10")
     assert "--scheduler.decay_lr=3e-5" in extras["act:lr3e-3"]  # 1% of its peak too
     flags = dict(f.removeprefix("--").split("=", 1) for f in extras["act:lr1e-3kl1"].split())
     assert flags["use_policy_training_preset"] == "false" and flags["optimizer.type"] == "adamw"
     assert (flags["optimizer.lr"], flags["scheduler.peak_lr"], flags["scheduler.decay_lr"]) == ("1e-3", "1e-3", "1e-5")
     assert (flags["optimizer.weight_decay"], flags["scheduler.type"], flags["policy.kl_weight"]) == ("1e-4", "cosine_decay_with_warmup", "1")
+    assert flags["scheduler.num_decay_steps"] == "10000"
     assert "--policy.kl_weight=10" in extras["act:lr3e-4"] and "--scheduler.decay_lr=3e-6" in extras["act:lr3e-4"]
